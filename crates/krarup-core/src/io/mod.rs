@@ -1,0 +1,9 @@
+//! Readers and writers: the photogrammetric project format and the results folder (FORMAT.md).
+
+mod project;
+mod results;
+mod table;
+
+pub use project::{read_project, AngleUnit, Project};
+pub use results::{write_results, ResultsContext};
+pub use table::InputError;

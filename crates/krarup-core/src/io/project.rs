@@ -1,0 +1,614 @@
+//! The photogrammetric project: project.toml and its CSV tables (FORMAT.md).
+
+use std::collections::{HashMap, HashSet};
+use std::path::{Path, PathBuf};
+
+use super::table::{InputError, Table};
+use crate::geometry::FrameCamera;
+use crate::problem::{
+    forward_intersection, Block, Camera, CameraId, ControlPoint, Image, ImageId, ImageObservation,
+    Point, PointId,
+};
+use crate::robust::Options;
+
+/// The unit of omega, phi, kappa in the project's files.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AngleUnit {
+    /// 400 per turn.
+    Gon,
+    /// 360 per turn.
+    Deg,
+    /// Radians.
+    Rad,
+}
+
+impl AngleUnit {
+    /// Radians per unit.
+    pub fn to_radians(self) -> f64 {
+        match self {
+            AngleUnit::Gon => std::f64::consts::PI / 200.0,
+            AngleUnit::Deg => std::f64::consts::PI / 180.0,
+            AngleUnit::Rad => 1.0,
+        }
+    }
+
+    /// The name used in project.toml.
+    pub fn name(self) -> &'static str {
+        match self {
+            AngleUnit::Gon => "gon",
+            AngleUnit::Deg => "deg",
+            AngleUnit::Rad => "rad",
+        }
+    }
+}
+
+/// A project read from disk: the block, its units and the options of project.toml.
+#[derive(Debug, Clone)]
+pub struct Project {
+    /// Free-text name.
+    pub name: String,
+    /// The project.toml that was read.
+    pub path: PathBuf,
+    /// Every input file (never overwritten by results).
+    pub inputs: Vec<PathBuf>,
+    /// Angle unit of the files.
+    pub angle_unit: AngleUnit,
+    /// Image unit (mm, um, px).
+    pub image_unit: String,
+    /// The block with approximate values.
+    pub block: Block,
+    /// Options from `[adjustment]` over the defaults.
+    pub options: Options,
+    /// Things worth telling the user that do not stop the adjustment.
+    pub warnings: Vec<String>,
+}
+
+fn toml_line(text: &str, span: Option<std::ops::Range<usize>>) -> Option<usize> {
+    span.map(|s| text[..s.start.min(text.len())].matches('\n').count() + 1)
+}
+
+fn key_line(text: &str, key: &str) -> Option<usize> {
+    text.lines()
+        .position(|l| {
+            let t = l.trim_start();
+            t.strip_prefix(key)
+                .is_some_and(|rest| rest.trim_start().starts_with('='))
+        })
+        .map(|i| i + 1)
+}
+
+struct Toml<'a> {
+    path: &'a Path,
+    text: &'a str,
+}
+
+impl Toml<'_> {
+    fn err(&self, key: &str, message: impl Into<String>) -> InputError {
+        InputError::new(
+            self.path,
+            key_line(self.text, key.rsplit('.').next().unwrap_or(key)),
+            Some(key),
+            message,
+        )
+    }
+
+    fn number(
+        &self,
+        table: &toml::Table,
+        key: &str,
+        full: &str,
+    ) -> Result<Option<f64>, InputError> {
+        match table.get(key) {
+            None => Ok(None),
+            Some(toml::Value::Float(f)) if f.is_finite() => Ok(Some(*f)),
+            Some(toml::Value::Integer(i)) => Ok(Some(*i as f64)),
+            Some(v) => Err(self.err(full, format!("expected a finite number, got {v}"))),
+        }
+    }
+
+    fn positive(
+        &self,
+        table: &toml::Table,
+        key: &str,
+        full: &str,
+    ) -> Result<Option<f64>, InputError> {
+        match self.number(table, key, full)? {
+            Some(v) if v <= 0.0 => Err(self.err(full, format!("must be positive, got {v}"))),
+            other => Ok(other),
+        }
+    }
+
+    fn string<'t>(
+        &self,
+        table: &'t toml::Table,
+        key: &str,
+        full: &str,
+    ) -> Result<Option<&'t str>, InputError> {
+        match table.get(key) {
+            None => Ok(None),
+            Some(toml::Value::String(s)) => Ok(Some(s)),
+            Some(v) => Err(self.err(full, format!("expected a string, got {v}"))),
+        }
+    }
+
+    fn only_keys(
+        &self,
+        table: &toml::Table,
+        allowed: &[&str],
+        prefix: &str,
+    ) -> Result<(), InputError> {
+        for key in table.keys() {
+            if !allowed.contains(&key.as_str()) {
+                let full = if prefix.is_empty() {
+                    key.clone()
+                } else {
+                    format!("{prefix}.{key}")
+                };
+                return Err(self.err(
+                    &full,
+                    format!("unknown key (known here: {})", allowed.join(", ")),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Read a project: `path` is project.toml or the folder holding it.
+pub fn read_project(path: &Path) -> Result<Project, InputError> {
+    let toml_path = if path.is_dir() {
+        path.join("project.toml")
+    } else {
+        path.to_path_buf()
+    };
+    let text = std::fs::read_to_string(&toml_path).map_err(|e| {
+        InputError::new(
+            &toml_path,
+            None,
+            None,
+            format!("cannot read the project file: {e}"),
+        )
+    })?;
+    let root: toml::Table = text.parse().map_err(|e: toml::de::Error| {
+        InputError::new(
+            &toml_path,
+            toml_line(&text, e.span()),
+            None,
+            e.message().to_string(),
+        )
+    })?;
+    let t = Toml {
+        path: &toml_path,
+        text: &text,
+    };
+    t.only_keys(
+        &root,
+        &[
+            "name",
+            "angle_unit",
+            "image_unit",
+            "sigma_image",
+            "flying_height",
+            "sigma_control_xy",
+            "sigma_control_z",
+            "files",
+            "camera",
+            "adjustment",
+        ],
+        "",
+    )?;
+    let dir = toml_path
+        .parent()
+        .map(Path::to_path_buf)
+        .unwrap_or_default();
+    let name = t.string(&root, "name", "name")?.unwrap_or("").to_string();
+    let angle_unit = match t
+        .string(&root, "angle_unit", "angle_unit")?
+        .unwrap_or("gon")
+    {
+        "gon" => AngleUnit::Gon,
+        "deg" => AngleUnit::Deg,
+        "rad" => AngleUnit::Rad,
+        other => {
+            return Err(t.err(
+                "angle_unit",
+                format!("'{other}' is not one of gon, deg, rad"),
+            ))
+        }
+    };
+    let image_unit = t
+        .string(&root, "image_unit", "image_unit")?
+        .unwrap_or("mm")
+        .to_string();
+    if !["mm", "um", "px"].contains(&image_unit.as_str()) {
+        return Err(t.err(
+            "image_unit",
+            format!("'{image_unit}' is not one of mm, um, px"),
+        ));
+    }
+    let sigma_image = t
+        .positive(&root, "sigma_image", "sigma_image")?
+        .ok_or_else(|| {
+            t.err(
+                "sigma_image",
+                "the a priori sigma of an image coordinate is required",
+            )
+        })?;
+    let flying_height = t.positive(&root, "flying_height", "flying_height")?;
+    let sigma_control_xy = t.positive(&root, "sigma_control_xy", "sigma_control_xy")?;
+    let sigma_control_z = t.positive(&root, "sigma_control_z", "sigma_control_z")?;
+
+    let files = match root.get("files") {
+        Some(toml::Value::Table(f)) => f.clone(),
+        Some(_) => return Err(t.err("files", "expected a table [files]")),
+        None => {
+            return Err(InputError::new(
+                &toml_path,
+                None,
+                Some("files"),
+                "the table [files] is missing",
+            ))
+        }
+    };
+    t.only_keys(
+        &files,
+        &["images", "observations", "control", "points"],
+        "files",
+    )?;
+    let file = |key: &str, required: bool| -> Result<Option<PathBuf>, InputError> {
+        match t.string(&files, key, &format!("files.{key}"))? {
+            Some(p) => Ok(Some(dir.join(p))),
+            None if required => Err(t.err(&format!("files.{key}"), "this file is required")),
+            None => Ok(None),
+        }
+    };
+    let images_path = file("images", true)?.unwrap_or_default();
+    let observations_path = file("observations", true)?.unwrap_or_default();
+    let control_path = file("control", false)?;
+    let points_path = file("points", false)?;
+
+    // Cameras.
+    let mut cameras = Vec::new();
+    let mut camera_ids = HashMap::new();
+    match root.get("camera") {
+        Some(toml::Value::Array(list)) => {
+            for (k, entry) in list.iter().enumerate() {
+                let prefix = format!("camera[{k}]");
+                let toml::Value::Table(c) = entry else {
+                    return Err(t.err("camera", "expected [[camera]] tables"));
+                };
+                t.only_keys(c, &["id", "principal_distance", "principal_point"], &prefix)?;
+                let id = t
+                    .string(c, "id", &format!("{prefix}.id"))?
+                    .filter(|s| !s.is_empty())
+                    .ok_or_else(|| {
+                        t.err(&format!("{prefix}.id"), "the camera needs a non-empty id")
+                    })?;
+                let pd = t
+                    .positive(
+                        c,
+                        "principal_distance",
+                        &format!("{prefix}.principal_distance"),
+                    )?
+                    .ok_or_else(|| t.err(&format!("{prefix}.principal_distance"), "required"))?;
+                let pp = match c.get("principal_point") {
+                    None => [0.0, 0.0],
+                    Some(toml::Value::Array(a)) if a.len() == 2 => {
+                        let mut pp = [0.0; 2];
+                        for (i, v) in a.iter().enumerate() {
+                            pp[i] = match v {
+                                toml::Value::Float(f) if f.is_finite() => *f,
+                                toml::Value::Integer(n) => *n as f64,
+                                _ => {
+                                    return Err(t.err(
+                                        &format!("{prefix}.principal_point"),
+                                        "expected two numbers",
+                                    ))
+                                }
+                            };
+                        }
+                        pp
+                    }
+                    Some(_) => {
+                        return Err(t.err(&format!("{prefix}.principal_point"), "expected [x0, y0]"))
+                    }
+                };
+                if camera_ids
+                    .insert(id.to_string(), CameraId(cameras.len() as u32))
+                    .is_some()
+                {
+                    return Err(t.err(
+                        &format!("{prefix}.id"),
+                        format!("duplicate camera id '{id}'"),
+                    ));
+                }
+                cameras.push(Camera {
+                    name: id.to_string(),
+                    model: FrameCamera {
+                        principal_distance: pd,
+                        x0: pp[0],
+                        y0: pp[1],
+                    },
+                });
+            }
+        }
+        Some(_) => return Err(t.err("camera", "expected [[camera]] tables")),
+        None => {
+            return Err(InputError::new(
+                &toml_path,
+                None,
+                Some("camera"),
+                "no [[camera]] is defined",
+            ))
+        }
+    }
+
+    // Options.
+    let mut options = Options::default();
+    if let Some(adj) = root.get("adjustment") {
+        let toml::Value::Table(adj) = adj else {
+            return Err(t.err("adjustment", "expected a table [adjustment]"));
+        };
+        for (key, value) in adj {
+            let text_value = match value {
+                toml::Value::String(s) => s.clone(),
+                toml::Value::Float(f) => f.to_string(),
+                toml::Value::Integer(i) => i.to_string(),
+                toml::Value::Boolean(b) => b.to_string(),
+                other => {
+                    return Err(t.err(
+                        &format!("adjustment.{key}"),
+                        format!("unsupported value {other}"),
+                    ))
+                }
+            };
+            options
+                .set(key, &text_value)
+                .map_err(|e| t.err(&format!("adjustment.{key}"), e))?;
+        }
+    }
+
+    // Images.
+    let table = Table::read(
+        &images_path,
+        &["image", "camera", "X0", "Y0", "Z0", "omega", "phi", "kappa"],
+    )?;
+    let to_rad = angle_unit.to_radians();
+    let mut images = Vec::new();
+    let mut image_ids = HashMap::new();
+    for row in table.rows() {
+        let id = row.id("image")?;
+        let cam = row.id("camera")?;
+        let camera = *camera_ids.get(&cam).ok_or_else(|| {
+            row.fail(
+                "camera",
+                format!("unknown camera '{cam}' (not in project.toml)"),
+            )
+        })?;
+        let mut o = [0.0; 6];
+        for (k, col) in ["X0", "Y0", "Z0", "omega", "phi", "kappa"]
+            .iter()
+            .enumerate()
+        {
+            o[k] = row.number(col)? * if k >= 3 { to_rad } else { 1.0 };
+        }
+        let fixed = row.flag("fixed")?;
+        if image_ids
+            .insert(id.clone(), ImageId(images.len() as u32))
+            .is_some()
+        {
+            return Err(row.fail("image", format!("duplicate image id '{id}'")));
+        }
+        images.push(Image {
+            name: id,
+            camera,
+            orientation: o,
+            fixed,
+        });
+    }
+    if images.is_empty() {
+        return Err(InputError::new(
+            &images_path,
+            None,
+            None,
+            "the table has no images",
+        ));
+    }
+
+    // Object points appear in observations, control and points.csv.
+    let mut points: Vec<Point> = Vec::new();
+    let mut point_ids: HashMap<String, PointId> = HashMap::new();
+    let mut point_id = |name: &str, points: &mut Vec<Point>| -> PointId {
+        *point_ids.entry(name.to_string()).or_insert_with(|| {
+            points.push(Point {
+                name: name.to_string(),
+                xyz: [f64::NAN; 3],
+            });
+            PointId(points.len() as u32 - 1)
+        })
+    };
+
+    let table = Table::read(&observations_path, &["image", "point", "x", "y"])?;
+    let mut observations = Vec::new();
+    let mut seen = HashSet::new();
+    for row in table.rows() {
+        let im = row.id("image")?;
+        let image = *image_ids.get(&im).ok_or_else(|| {
+            row.fail(
+                "image",
+                format!("unknown image '{im}' (not in {})", images_path.display()),
+            )
+        })?;
+        let pname = row.id("point")?;
+        let point = point_id(&pname, &mut points);
+        let xy = [row.number("x")?, row.number("y")?];
+        let sigma = row.optional_sigma("sigma")?.unwrap_or(sigma_image);
+        if !seen.insert((image, point)) {
+            return Err(row.fail(
+                "point",
+                format!("point '{pname}' is measured twice in image '{im}'"),
+            ));
+        }
+        observations.push(ImageObservation {
+            image,
+            point,
+            xy,
+            sigma,
+        });
+    }
+
+    let mut control = Vec::new();
+    let mut inputs = vec![
+        toml_path.clone(),
+        images_path.clone(),
+        observations_path.clone(),
+    ];
+    if let Some(cp) = &control_path {
+        inputs.push(cp.clone());
+        let table = Table::read(cp, &["point", "X", "Y", "Z"])?;
+        let mut seen = HashSet::new();
+        for row in table.rows() {
+            let pname = row.id("point")?;
+            let check = row.flag("check")?;
+            let xy_col = table.has("sigma_xy");
+            let z_col = table.has("sigma_z");
+            let sigma_xy = if xy_col {
+                row.optional_sigma("sigma_xy")?
+            } else if check {
+                None
+            } else {
+                Some(sigma_control_xy.ok_or_else(|| {
+                    row.fail(
+                        "sigma_xy",
+                        "control.csv has no column sigma_xy and project.toml no sigma_control_xy",
+                    )
+                })?)
+            };
+            let sigma_z = if z_col {
+                row.optional_sigma("sigma_z")?
+            } else if check {
+                None
+            } else {
+                Some(sigma_control_z.ok_or_else(|| {
+                    row.fail(
+                        "sigma_z",
+                        "control.csv has no column sigma_z and project.toml no sigma_control_z",
+                    )
+                })?)
+            };
+            let x = row.optional_number("X")?;
+            let y = row.optional_number("Y")?;
+            let z = row.optional_number("Z")?;
+            let need = |v: Option<f64>, col: &str, used: bool| -> Result<f64, InputError> {
+                match v {
+                    Some(v) => Ok(v),
+                    None if !used => Ok(f64::NAN),
+                    None => Err(row.fail(col, "the value is empty")),
+                }
+            };
+            let xyz = [
+                need(x, "X", sigma_xy.is_some() || check)?,
+                need(y, "Y", sigma_xy.is_some() || check)?,
+                need(z, "Z", sigma_z.is_some() || check)?,
+            ];
+            if !check && sigma_xy.is_none() && sigma_z.is_none() {
+                return Err(row.fail("sigma_xy", format!("control point '{pname}' has neither sigma_xy nor sigma_z: nothing is observed")));
+            }
+            if !seen.insert(pname.clone()) {
+                return Err(row.fail("point", format!("duplicate control point '{pname}'")));
+            }
+            let point = point_id(&pname, &mut points);
+            control.push(ControlPoint {
+                point,
+                xyz,
+                sigma_xy: if check { None } else { sigma_xy },
+                sigma_z: if check { None } else { sigma_z },
+                check,
+            });
+        }
+    }
+    if let Some(pp) = &points_path {
+        inputs.push(pp.clone());
+        let table = Table::read(pp, &["point", "X", "Y", "Z"])?;
+        let mut seen = HashSet::new();
+        for row in table.rows() {
+            let pname = row.id("point")?;
+            let xyz = [row.number("X")?, row.number("Y")?, row.number("Z")?];
+            if !seen.insert(pname.clone()) {
+                return Err(row.fail("point", format!("duplicate point '{pname}'")));
+            }
+            let id = point_id(&pname, &mut points);
+            points[id.0 as usize].xyz = xyz;
+        }
+    }
+
+    let mut block = Block {
+        cameras,
+        images,
+        points,
+        observations,
+        control,
+        sigma_ref: sigma_image,
+        flying_height,
+    };
+    let mut warnings = Vec::new();
+    let rays = block.rays();
+    for c in &block.control {
+        if rays[c.point.0 as usize] == 0 {
+            warnings.push(format!(
+                "control point '{}' is not measured in any image and is not used",
+                block.points[c.point.0 as usize].name
+            ));
+        }
+    }
+    approximate_points(&mut block)
+        .map_err(|e| InputError::new(&observations_path, None, None, e.to_string()))?;
+    block
+        .check_geometry()
+        .map_err(|e| InputError::new(&toml_path, None, None, e.to_string()))?;
+    Ok(Project {
+        name,
+        path: toml_path,
+        inputs,
+        angle_unit,
+        image_unit,
+        block,
+        options,
+        warnings,
+    })
+}
+
+/// Give every observed point without approximate coordinates a position: control coordinates
+/// where complete, else forward intersection.
+fn approximate_points(block: &mut Block) -> Result<(), crate::problem::BlockError> {
+    let mut by_point: Vec<Vec<usize>> = vec![Vec::new(); block.points.len()];
+    for (k, o) in block.observations.iter().enumerate() {
+        by_point[o.point.0 as usize].push(k);
+    }
+    for c in block.control.iter().filter(|c| !c.check) {
+        let p = &mut block.points[c.point.0 as usize];
+        if p.xyz.iter().any(|v| v.is_nan()) && c.xyz.iter().all(|v| v.is_finite()) {
+            p.xyz = c.xyz;
+        }
+    }
+    for i in 0..block.points.len() {
+        if by_point[i].is_empty() || block.points[i].xyz.iter().all(|v| v.is_finite()) {
+            continue;
+        }
+        match forward_intersection(block, &by_point[i]) {
+            Some(x) => block.points[i].xyz = x,
+            None if by_point[i].len() < 2 => {
+                return Err(crate::problem::BlockError::Undetermined {
+                    point: block.points[i].name.clone(),
+                    rays: by_point[i].len(),
+                });
+            }
+            None => {
+                return Err(crate::problem::BlockError::NoIntersection(
+                    block.points[i].name.clone(),
+                ))
+            }
+        }
+    }
+    Ok(())
+}

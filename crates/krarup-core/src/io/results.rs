@@ -1,0 +1,297 @@
+//! The results folder (FORMAT.md): every file written to a temporary name first, then renamed,
+//! so that a failure leaves no half-written file; input files are never overwritten.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use serde_json::json;
+
+use crate::robust::{Adjustment, GroupKind};
+use crate::solve::Outcome;
+
+/// What the results writer needs besides the outcome.
+pub struct ResultsContext<'a> {
+    /// Radians to the output angle unit: output = radians / to_radians.
+    pub angle_to_radians: f64,
+    /// Files that must not be overwritten.
+    pub inputs: &'a [PathBuf],
+    /// Extra entries for summary.json (project name, units, ...).
+    pub extra: serde_json::Map<String, serde_json::Value>,
+}
+
+fn num(x: f64) -> String {
+    if x.is_finite() {
+        format!("{x}")
+    } else {
+        String::new()
+    }
+}
+
+/// One row of observations.csv.
+struct GroupRow {
+    kind: GroupKind,
+    image: String,
+    point: String,
+    v: Vec<f64>,
+    r: f64,
+    u: f64,
+    p: f64,
+    gross: bool,
+}
+
+fn group_rows(outcome: &Outcome) -> Vec<GroupRow> {
+    let a: &Adjustment = &outcome.adjustment;
+    let b = &outcome.block;
+    let n_obs = b.observations.len();
+    let sources = &outcome.control_groups;
+    (0..a.p.len())
+        .map(|g| {
+            let (kind, image, point) = if g < n_obs {
+                let o = &b.observations[g];
+                (
+                    GroupKind::Image,
+                    b.images[o.image.0 as usize].name.clone(),
+                    b.points[o.point.0 as usize].name.clone(),
+                )
+            } else {
+                let (ci, z) = sources[g - n_obs];
+                let kind = if z {
+                    GroupKind::ControlZ
+                } else {
+                    GroupKind::ControlXy
+                };
+                (
+                    kind,
+                    String::new(),
+                    b.points[b.control[ci].point.0 as usize].name.clone(),
+                )
+            };
+            GroupRow {
+                kind,
+                image,
+                point,
+                v: a.residuals[a.offsets[g]..a.offsets[g + 1]].to_vec(),
+                r: a.r[g],
+                u: a.u[g],
+                p: a.p[g],
+                gross: a.gross[g],
+            }
+        })
+        .collect()
+}
+
+fn observations_csv(rows: &[&GroupRow]) -> String {
+    let mut s = String::from("kind,image,point,v1,v2,r,u,p,gross\n");
+    for r in rows {
+        let v2 = r.v.get(1).map(|&x| num(x)).unwrap_or_default();
+        let _ = writeln!(
+            s,
+            "{},{},{},{},{},{},{},{},{}",
+            r.kind.name(),
+            csv_field(&r.image),
+            csv_field(&r.point),
+            num(r.v[0]),
+            v2,
+            num(r.r),
+            num(r.u),
+            num(r.p),
+            u8::from(r.gross)
+        );
+    }
+    s
+}
+
+fn csv_field(s: &str) -> String {
+    if s.contains([',', '"', '\n']) {
+        format!("\"{}\"", s.replace('"', "\"\""))
+    } else {
+        s.to_string()
+    }
+}
+
+/// Write the results folder `dir` for `outcome`.
+pub fn write_results(
+    dir: &Path,
+    outcome: &Outcome,
+    ctx: &ResultsContext<'_>,
+) -> Result<Vec<PathBuf>, String> {
+    let a = &outcome.adjustment;
+    let b = &outcome.block;
+    let rows = group_rows(outcome);
+    let all: Vec<&GroupRow> = rows.iter().collect();
+    let mut gross: Vec<&GroupRow> = rows.iter().filter(|r| r.gross).collect();
+    gross.sort_by(|x, y| y.u.total_cmp(&x.u));
+    let unresolved = outcome
+        .active
+        .iter()
+        .zip(&a.resolved)
+        .filter(|(&act, &res)| act && !res)
+        .count();
+
+    let trace: Vec<_> = a
+        .trace
+        .iter()
+        .map(|t| json!({"phase": t.phase.name(), "iteration": t.iteration, "sigma0": t.sigma0, "reduced": t.reduced, "rejected": t.rejected, "max_correction": t.max_correction, "damped": t.damped}))
+        .collect();
+    let gross_list: Vec<_> = gross
+        .iter()
+        .map(|r| json!({"kind": r.kind.name(), "image": if r.image.is_empty() { serde_json::Value::Null } else { json!(r.image) }, "point": r.point, "v": r.v, "r": r.r, "u": r.u, "p": r.p}))
+        .collect();
+    let mut summary = serde_json::Map::new();
+    summary.insert("status".into(), json!(a.status.name()));
+    if let Some(m) = &a.message {
+        summary.insert("message".into(), json!(m));
+    }
+    summary.insert("method".into(), json!(a.method.name()));
+    summary.insert(
+        "sigma0".into(),
+        if a.sigma0.is_finite() {
+            json!(a.sigma0)
+        } else {
+            serde_json::Value::Null
+        },
+    );
+    summary.insert("sigma_ref".into(), json!(b.sigma_ref));
+    summary.insert("redundancy".into(), json!(a.redundancy));
+    summary.insert("iterations".into(), json!(trace));
+    summary.insert("gross_errors".into(), json!(gross.len()));
+    summary.insert("unresolved".into(), json!(unresolved));
+    summary.insert("gross_error_list".into(), json!(gross_list));
+    summary.insert(
+        "unresolved_points".into(),
+        json!(b
+            .points
+            .iter()
+            .zip(outcome.active.iter().zip(&a.resolved))
+            .filter(|(_, (&act, &res))| act && !res)
+            .map(|(p, _)| p.name.clone())
+            .collect::<Vec<_>>()),
+    );
+    summary.insert("length_scale".into(), json!(outcome.length_scale));
+    summary.insert("counts".into(), json!({"images": b.images.len(), "points": outcome.active.iter().filter(|&&x| x).count(), "image_observations": b.observations.len(), "groups": a.p.len()}));
+    summary.insert(
+        "options".into(),
+        serde_json::to_value(&outcome.options).unwrap_or_default(),
+    );
+    summary.insert(
+        "timings".into(),
+        serde_json::to_value(outcome.timings).unwrap_or_default(),
+    );
+    for (k, v) in &ctx.extra {
+        summary.insert(k.clone(), v.clone());
+    }
+    let summary_text = serde_json::to_string_pretty(&serde_json::Value::Object(summary))
+        .map_err(|e| e.to_string())?
+        + "\n";
+
+    let mut images = String::from("image,camera,X0,Y0,Z0,omega,phi,kappa,fixed\n");
+    for im in &b.images {
+        let o = &im.orientation;
+        let k = ctx.angle_to_radians;
+        let _ = writeln!(
+            images,
+            "{},{},{},{},{},{},{},{},{}",
+            csv_field(&im.name),
+            csv_field(&b.cameras[im.camera.0 as usize].name),
+            num(o[0]),
+            num(o[1]),
+            num(o[2]),
+            num(o[3] / k),
+            num(o[4] / k),
+            num(o[5] / k),
+            u8::from(im.fixed)
+        );
+    }
+    let mut points = String::from("point,X,Y,Z,rays,resolved\n");
+    for (i, p) in b.points.iter().enumerate() {
+        if !outcome.active[i] {
+            continue;
+        }
+        let _ = writeln!(
+            points,
+            "{},{},{},{},{},{}",
+            csv_field(&p.name),
+            num(p.xyz[0]),
+            num(p.xyz[1]),
+            num(p.xyz[2]),
+            outcome.rays[i],
+            u8::from(a.resolved[i])
+        );
+    }
+    let mut checks = String::from("point,dX,dY,dZ\n");
+    for c in b.control.iter().filter(|c| c.check) {
+        let i = c.point.0 as usize;
+        if !outcome.active[i] {
+            continue;
+        }
+        let p = &b.points[i].xyz;
+        let _ = writeln!(
+            checks,
+            "{},{},{},{}",
+            csv_field(&b.points[i].name),
+            num(p[0] - c.xyz[0]),
+            num(p[1] - c.xyz[1]),
+            num(p[2] - c.xyz[2])
+        );
+    }
+
+    let files = [
+        ("summary.json", summary_text),
+        ("observations.csv", observations_csv(&all)),
+        ("gross_errors.csv", observations_csv(&gross)),
+        ("images.csv", images),
+        ("points.csv", points),
+        ("check_points.csv", checks),
+    ];
+    write_all(dir, &files, ctx.inputs)
+}
+
+/// Write every file to a temporary name, then rename them all into place.
+pub(crate) fn write_all(
+    dir: &Path,
+    files: &[(&str, String)],
+    inputs: &[PathBuf],
+) -> Result<Vec<PathBuf>, String> {
+    std::fs::create_dir_all(dir)
+        .map_err(|e| format!("cannot create the results folder {}: {e}", dir.display()))?;
+    let canonical_inputs: Vec<PathBuf> = inputs
+        .iter()
+        .filter_map(|p| p.canonicalize().ok())
+        .collect();
+    let mut written = Vec::new();
+    for (name, _) in files {
+        let target = dir.join(name);
+        if let Ok(c) = target.canonicalize() {
+            if canonical_inputs.contains(&c) {
+                return Err(format!(
+                    "refusing to overwrite the input file {}: choose another --out folder",
+                    target.display()
+                ));
+            }
+        }
+    }
+    let mut temps = Vec::new();
+    for (name, content) in files {
+        let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
+        if let Err(e) = std::fs::write(&tmp, content) {
+            for t in &temps {
+                let _ = std::fs::remove_file(t);
+            }
+            let _ = std::fs::remove_file(&tmp);
+            return Err(format!("cannot write {}: {e}", tmp.display()));
+        }
+        temps.push(tmp);
+    }
+    for ((name, _), tmp) in files.iter().zip(&temps) {
+        let target = dir.join(name);
+        std::fs::rename(tmp, &target).map_err(|e| {
+            format!(
+                "cannot rename {} to {}: {e}",
+                tmp.display(),
+                target.display()
+            )
+        })?;
+        written.push(target);
+    }
+    Ok(written)
+}

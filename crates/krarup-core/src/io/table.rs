@@ -1,0 +1,222 @@
+//! CSV tables with named columns, and input errors that name file, line and field.
+
+use std::collections::HashMap;
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+/// Bad input: the file, the line (1-based, when known) and the field, with a message.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct InputError {
+    /// The file.
+    pub file: PathBuf,
+    /// The line, from 1.
+    pub line: Option<usize>,
+    /// The column or key.
+    pub field: Option<String>,
+    /// What is wrong.
+    pub message: String,
+}
+
+impl InputError {
+    /// An error in `file` at `line`, field `field`.
+    pub fn new(
+        file: &Path,
+        line: Option<usize>,
+        field: Option<&str>,
+        message: impl Into<String>,
+    ) -> Self {
+        InputError {
+            file: file.to_path_buf(),
+            line,
+            field: field.map(str::to_owned),
+            message: message.into(),
+        }
+    }
+}
+
+impl fmt::Display for InputError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}", self.file.display())?;
+        if let Some(line) = self.line {
+            write!(f, ", line {line}")?;
+        }
+        if let Some(field) = &self.field {
+            write!(f, ", field '{field}'")?;
+        }
+        write!(f, ": {}", self.message)
+    }
+}
+
+impl std::error::Error for InputError {}
+
+/// One row of a table, with access to its fields by column name.
+pub struct Row<'t> {
+    table: &'t Table,
+    record: &'t csv::StringRecord,
+    /// The line of the row in the file.
+    pub line: usize,
+}
+
+/// A CSV table read whole.
+pub struct Table {
+    /// The file it came from.
+    pub path: PathBuf,
+    columns: HashMap<String, usize>,
+    records: Vec<(usize, csv::StringRecord)>,
+}
+
+impl Table {
+    /// Read a CSV file with a header row; `required` columns must be present.
+    pub fn read(path: &Path, required: &[&str]) -> Result<Table, InputError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| InputError::new(path, None, None, format!("cannot read the file: {e}")))?;
+        let mut reader = csv::ReaderBuilder::new()
+            .has_headers(true)
+            .trim(csv::Trim::All)
+            .flexible(false)
+            .from_reader(text.as_bytes());
+        let headers = reader.headers().map_err(|e| csv_error(path, e))?.clone();
+        let mut columns = HashMap::new();
+        for (i, h) in headers.iter().enumerate() {
+            let name = h.trim_start_matches('\u{feff}').to_string();
+            if name.is_empty() {
+                return Err(InputError::new(
+                    path,
+                    Some(1),
+                    None,
+                    format!("column {} of the header is empty", i + 1),
+                ));
+            }
+            if columns.insert(name.clone(), i).is_some() {
+                return Err(InputError::new(
+                    path,
+                    Some(1),
+                    Some(&name),
+                    "the column appears twice in the header",
+                ));
+            }
+        }
+        for &r in required {
+            if !columns.contains_key(r) {
+                return Err(InputError::new(
+                    path,
+                    Some(1),
+                    Some(r),
+                    format!(
+                        "required column is missing (required: {})",
+                        required.join(",")
+                    ),
+                ));
+            }
+        }
+        let mut records = Vec::new();
+        for rec in reader.records() {
+            let rec = rec.map_err(|e| csv_error(path, e))?;
+            let line = rec.position().map(|p| p.line() as usize).unwrap_or(0);
+            if rec.iter().all(|f| f.is_empty()) {
+                continue;
+            }
+            records.push((line, rec));
+        }
+        Ok(Table {
+            path: path.to_path_buf(),
+            columns,
+            records,
+        })
+    }
+
+    /// Whether the table has the column.
+    pub fn has(&self, column: &str) -> bool {
+        self.columns.contains_key(column)
+    }
+
+    /// The rows, in file order.
+    pub fn rows(&self) -> impl Iterator<Item = Row<'_>> {
+        self.records.iter().map(move |(line, record)| Row {
+            table: self,
+            record,
+            line: *line,
+        })
+    }
+}
+
+fn csv_error(path: &Path, e: csv::Error) -> InputError {
+    let line = e.position().map(|p| p.line() as usize);
+    let message = match e.kind() {
+        csv::ErrorKind::UnequalLengths {
+            expected_len, len, ..
+        } => format!("the row has {len} fields, the header {expected_len}"),
+        csv::ErrorKind::Utf8 { .. } => "the text is not valid UTF-8".to_string(),
+        _ => e.to_string(),
+    };
+    InputError::new(path, line, None, message)
+}
+
+impl Row<'_> {
+    fn raw(&self, column: &str) -> Option<&str> {
+        self.table
+            .columns
+            .get(column)
+            .and_then(|&i| self.record.get(i))
+    }
+
+    fn error(&self, column: &str, message: impl Into<String>) -> InputError {
+        InputError::new(&self.table.path, Some(self.line), Some(column), message)
+    }
+
+    /// A non-empty identifier.
+    pub fn id(&self, column: &str) -> Result<String, InputError> {
+        match self.raw(column) {
+            Some(s) if !s.is_empty() => Ok(s.to_string()),
+            _ => Err(self.error(column, "the identifier is empty")),
+        }
+    }
+
+    /// A finite number.
+    pub fn number(&self, column: &str) -> Result<f64, InputError> {
+        let s = self.raw(column).unwrap_or("");
+        if s.is_empty() {
+            return Err(self.error(column, "the value is empty"));
+        }
+        let v: f64 = s
+            .parse()
+            .map_err(|_| self.error(column, format!("'{s}' is not a number")))?;
+        if !v.is_finite() {
+            return Err(self.error(column, format!("'{s}' is not a finite number")));
+        }
+        Ok(v)
+    }
+
+    /// An optional number: `None` for a missing column or an empty cell.
+    pub fn optional_number(&self, column: &str) -> Result<Option<f64>, InputError> {
+        match self.raw(column) {
+            None | Some("") => Ok(None),
+            Some(_) => self.number(column).map(Some),
+        }
+    }
+
+    /// An optional positive number (a sigma).
+    pub fn optional_sigma(&self, column: &str) -> Result<Option<f64>, InputError> {
+        match self.optional_number(column)? {
+            Some(v) if v <= 0.0 => Err(self.error(
+                column,
+                format!("a standard deviation must be positive, got {v}"),
+            )),
+            other => Ok(other),
+        }
+    }
+
+    /// An optional 0/1 flag (empty or missing: false).
+    pub fn flag(&self, column: &str) -> Result<bool, InputError> {
+        match self.raw(column) {
+            None | Some("") | Some("0") => Ok(false),
+            Some("1") => Ok(true),
+            Some(s) => Err(self.error(column, format!("expected 0 or 1, got '{s}'"))),
+        }
+    }
+
+    /// An error about this row.
+    pub fn fail(&self, column: &str, message: impl Into<String>) -> InputError {
+        self.error(column, message)
+    }
+}

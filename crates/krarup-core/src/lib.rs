@@ -1,0 +1,27 @@
+//! krarup: bundle adjustment with automatic gross error detection by the Danish method of
+//! weight reduction (T. Krarup; J. Juhl). See SPEC.md for the method and FORMAT.md for the files.
+
+pub mod geometry;
+pub mod io;
+pub mod problem;
+pub mod robust;
+pub mod solve;
+
+pub use io::{read_project, write_results, InputError, Project};
+pub use problem::{Block, BlockError};
+pub use robust::{Adjustment, Method, Options, Status, TraceEntry};
+pub use solve::{adjust, Outcome};
+
+/// Every failure of the core, for the bindings to convert in one place.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// Bad input: file, line and field named.
+    #[error("{0}")]
+    Input(#[from] InputError),
+    /// A block that cannot be adjusted as it is (no datum, undetermined points).
+    #[error("{0}")]
+    Block(#[from] BlockError),
+    /// Writing results failed.
+    #[error("{0}")]
+    Output(String),
+}

@@ -1,0 +1,387 @@
+//! The options of the reweighting schedule: every constant of SPEC.md, by name.
+
+use std::fmt;
+use std::str::FromStr;
+
+use serde::Serialize;
+
+use super::weight::WeightFunction;
+
+/// The reweighting method.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Method {
+    /// Least squares, then the drastic and the soft phase (SPEC.md section 5).
+    Danish,
+    /// Plain least squares, iterated until converged; flags nothing.
+    LeastSquares,
+    /// Least squares, then iteratively reweighted Lp-norm (SPEC.md section 8).
+    Lp,
+}
+
+impl Method {
+    /// Every method, in the order the documentation lists them.
+    pub const ALL: [Method; 3] = [Method::Danish, Method::LeastSquares, Method::Lp];
+
+    /// The name used in files, on the command line and in reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Danish => "danish",
+            Method::LeastSquares => "least_squares",
+            Method::Lp => "lp",
+        }
+    }
+}
+
+impl fmt::Display for Method {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Method {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Method::ALL
+            .into_iter()
+            .find(|m| m.name() == s)
+            .ok_or_else(|| {
+                let names: Vec<_> = Method::ALL.iter().map(|m| m.name()).collect();
+                format!(
+                    "unknown method '{s}' (expected one of: {})",
+                    names.join(", ")
+                )
+            })
+    }
+}
+
+/// The linear solver for the reduced (camera) system.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LinearSolver {
+    /// Dense for small systems, sparse otherwise.
+    Auto,
+    /// Dense Cholesky of the reduced system.
+    Dense,
+    /// Sparse Cholesky (faer), symbolic analysis once.
+    Sparse,
+}
+
+impl LinearSolver {
+    const ALL: [LinearSolver; 3] = [
+        LinearSolver::Auto,
+        LinearSolver::Dense,
+        LinearSolver::Sparse,
+    ];
+    fn name(self) -> &'static str {
+        match self {
+            LinearSolver::Auto => "auto",
+            LinearSolver::Dense => "dense",
+            LinearSolver::Sparse => "sparse",
+        }
+    }
+}
+
+impl fmt::Display for LinearSolver {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for LinearSolver {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        LinearSolver::ALL
+            .into_iter()
+            .find(|m| m.name() == s)
+            .ok_or_else(|| format!("unknown linear_solver '{s}' (expected auto, dense or sparse)"))
+    }
+}
+
+/// Options of an adjustment. Every field is a named option that project.toml
+/// `[adjustment]` and `--set name=value` can change.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Options {
+    /// The reweighting method.
+    pub method: Method,
+    /// Least-squares iterations before the drastic phase (paper: 2-3).
+    pub ls_iterations: usize,
+    /// Iteration limit of the method `least_squares`.
+    pub ls_max_iterations: usize,
+    /// Iterations of the drastic phase.
+    pub drastic_iterations: usize,
+    /// One extra drastic iteration when sigma0 fell by more than this fraction.
+    pub drastic_extra_decrease: f64,
+    /// Iteration limit of the soft phase (and of the Lp phase).
+    pub soft_max_iterations: usize,
+    /// k of the drastic phase.
+    pub drastic_k: f64,
+    /// a of the drastic phase.
+    pub drastic_a: f64,
+    /// Polynomial threshold of the drastic phase.
+    pub drastic_poly: f64,
+    /// k of the soft phase.
+    pub soft_k: f64,
+    /// a of the soft phase.
+    pub soft_a: f64,
+    /// Polynomial threshold of the soft phase.
+    pub soft_poly: f64,
+    /// Below this standardized residual the weight is one.
+    pub weight_one_below: f64,
+    /// Coefficient of the exponential.
+    pub exp_coefficient: f64,
+    /// Numerator of the polynomial tail.
+    pub poly_coefficient: f64,
+    /// Keep the exponential beyond the polynomial threshold, in both phases.
+    pub continuous_tail: bool,
+    /// Residual multiplier for image points of two-ray object points (drastic phase).
+    pub multiplier_two_rays: f64,
+    /// Residual multiplier for image points of three-ray object points (drastic phase).
+    pub multiplier_three_rays: f64,
+    /// Lower bound of the weight in the normal equations (reports use the literal p).
+    pub normal_weight_floor: f64,
+    /// Groups with p below this bound do not count in sigma0.
+    pub sigma0_min_weight: f64,
+    /// Include p in the sigma0 sum.
+    pub sigma0_weighted: bool,
+    /// Groups with final p below this bound are gross errors.
+    pub flag_below: f64,
+    /// Convergence: largest point correction below this fraction of the flying height.
+    pub convergence_ratio: f64,
+    /// Norm b of the Lp method.
+    pub lp_norm: f64,
+    /// Linear solver of the reduced system.
+    pub linear_solver: LinearSolver,
+    /// Levenberg-Marquardt retries of a step that increased the weighted sum of squares.
+    pub max_damping_retries: usize,
+}
+
+impl Default for Options {
+    fn default() -> Self {
+        Options {
+            method: Method::Danish,
+            ls_iterations: 3,
+            ls_max_iterations: 10,
+            drastic_iterations: 2,
+            drastic_extra_decrease: 0.20,
+            soft_max_iterations: 10,
+            drastic_k: 1.0,
+            drastic_a: 4.4,
+            drastic_poly: 3.2,
+            soft_k: 0.6,
+            soft_a: 6.0,
+            soft_poly: 6.0,
+            weight_one_below: 1.0,
+            exp_coefficient: 0.05,
+            poly_coefficient: 0.0225,
+            continuous_tail: false,
+            multiplier_two_rays: 1.6,
+            multiplier_three_rays: 1.3,
+            normal_weight_floor: 1e-10,
+            sigma0_min_weight: 0.1,
+            sigma0_weighted: true,
+            flag_below: 0.1,
+            convergence_ratio: 1e-5,
+            lp_norm: 1.0,
+            linear_solver: LinearSolver::Auto,
+            max_damping_retries: 10,
+        }
+    }
+}
+
+fn parse<T: FromStr>(name: &str, value: &str) -> Result<T, String> {
+    value.trim().parse().map_err(|_| {
+        format!(
+            "option '{name}': cannot read '{value}' as a {}",
+            std::any::type_name::<T>()
+        )
+    })
+}
+
+fn parse_bool(name: &str, value: &str) -> Result<bool, String> {
+    match value.trim() {
+        "true" | "1" | "yes" => Ok(true),
+        "false" | "0" | "no" => Ok(false),
+        _ => Err(format!(
+            "option '{name}': expected true or false, got '{value}'"
+        )),
+    }
+}
+
+impl Options {
+    /// The names of all options, as accepted by [`Options::set`].
+    pub const NAMES: [&'static str; 26] = [
+        "method",
+        "ls_iterations",
+        "ls_max_iterations",
+        "drastic_iterations",
+        "drastic_extra_decrease",
+        "soft_max_iterations",
+        "drastic_k",
+        "drastic_a",
+        "drastic_poly",
+        "soft_k",
+        "soft_a",
+        "soft_poly",
+        "weight_one_below",
+        "exp_coefficient",
+        "poly_coefficient",
+        "continuous_tail",
+        "multiplier_two_rays",
+        "multiplier_three_rays",
+        "normal_weight_floor",
+        "sigma0_min_weight",
+        "sigma0_weighted",
+        "flag_below",
+        "convergence_ratio",
+        "lp_norm",
+        "linear_solver",
+        "max_damping_retries",
+    ];
+
+    /// Set one option from its textual value (`--set name=value`, project.toml).
+    pub fn set(&mut self, name: &str, value: &str) -> Result<(), String> {
+        let v = value;
+        match name {
+            "method" => self.method = v.trim().parse()?,
+            "ls_iterations" => self.ls_iterations = parse(name, v)?,
+            "ls_max_iterations" => self.ls_max_iterations = parse(name, v)?,
+            "drastic_iterations" => self.drastic_iterations = parse(name, v)?,
+            "drastic_extra_decrease" => self.drastic_extra_decrease = parse(name, v)?,
+            "soft_max_iterations" => self.soft_max_iterations = parse(name, v)?,
+            "drastic_k" => self.drastic_k = parse(name, v)?,
+            "drastic_a" => self.drastic_a = parse(name, v)?,
+            "drastic_poly" => self.drastic_poly = parse(name, v)?,
+            "soft_k" => self.soft_k = parse(name, v)?,
+            "soft_a" => self.soft_a = parse(name, v)?,
+            "soft_poly" => self.soft_poly = parse(name, v)?,
+            "weight_one_below" => self.weight_one_below = parse(name, v)?,
+            "exp_coefficient" => self.exp_coefficient = parse(name, v)?,
+            "poly_coefficient" => self.poly_coefficient = parse(name, v)?,
+            "continuous_tail" => self.continuous_tail = parse_bool(name, v)?,
+            "multiplier_two_rays" => self.multiplier_two_rays = parse(name, v)?,
+            "multiplier_three_rays" => self.multiplier_three_rays = parse(name, v)?,
+            "normal_weight_floor" => self.normal_weight_floor = parse(name, v)?,
+            "sigma0_min_weight" => self.sigma0_min_weight = parse(name, v)?,
+            "sigma0_weighted" => self.sigma0_weighted = parse_bool(name, v)?,
+            "flag_below" => self.flag_below = parse(name, v)?,
+            "convergence_ratio" => self.convergence_ratio = parse(name, v)?,
+            "lp_norm" => self.lp_norm = parse(name, v)?,
+            "linear_solver" => self.linear_solver = v.trim().parse()?,
+            "max_damping_retries" => self.max_damping_retries = parse(name, v)?,
+            _ => {
+                return Err(format!(
+                    "unknown option '{name}' (known: {})",
+                    Self::NAMES.join(", ")
+                ))
+            }
+        }
+        self.validate()
+    }
+
+    /// Check that the values make sense together.
+    pub fn validate(&self) -> Result<(), String> {
+        let positive = [
+            ("drastic_a", self.drastic_a),
+            ("soft_a", self.soft_a),
+            ("drastic_k", self.drastic_k),
+            ("soft_k", self.soft_k),
+            ("drastic_poly", self.drastic_poly),
+            ("soft_poly", self.soft_poly),
+            ("exp_coefficient", self.exp_coefficient),
+            ("poly_coefficient", self.poly_coefficient),
+            ("convergence_ratio", self.convergence_ratio),
+            ("multiplier_two_rays", self.multiplier_two_rays),
+            ("multiplier_three_rays", self.multiplier_three_rays),
+            ("lp_norm", self.lp_norm),
+        ];
+        for (name, value) in positive {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(format!(
+                    "option '{name}' must be a positive number, got {value}"
+                ));
+            }
+        }
+        let unit = [
+            ("drastic_extra_decrease", self.drastic_extra_decrease),
+            ("normal_weight_floor", self.normal_weight_floor),
+            ("sigma0_min_weight", self.sigma0_min_weight),
+            ("flag_below", self.flag_below),
+        ];
+        for (name, value) in unit {
+            if !(0.0..1.0).contains(&value) {
+                return Err(format!("option '{name}' must lie in [0, 1), got {value}"));
+            }
+        }
+        if !(self.weight_one_below.is_finite() && self.weight_one_below >= 0.0) {
+            return Err("option 'weight_one_below' must be >= 0".into());
+        }
+        if self.ls_max_iterations == 0 || self.soft_max_iterations == 0 {
+            return Err("iteration limits must be at least 1".into());
+        }
+        if self.method == Method::Danish && self.drastic_iterations == 0 {
+            return Err("option 'drastic_iterations' must be at least 1".into());
+        }
+        Ok(())
+    }
+
+    /// The weight function of the drastic phase.
+    pub fn drastic(&self) -> WeightFunction {
+        WeightFunction {
+            k: self.drastic_k,
+            a: self.drastic_a,
+            u_poly: self.drastic_poly,
+            u_one: self.weight_one_below,
+            exp_coefficient: self.exp_coefficient,
+            poly_coefficient: self.poly_coefficient,
+            continuous_tail: self.continuous_tail,
+        }
+    }
+
+    /// The weight function of the soft phase.
+    pub fn soft(&self) -> WeightFunction {
+        WeightFunction {
+            k: self.soft_k,
+            a: self.soft_a,
+            u_poly: self.soft_poly,
+            ..self.drastic()
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_name_can_be_set() {
+        let defaults = Options::default();
+        let json = serde_json::to_value(&defaults).unwrap();
+        for name in Options::NAMES {
+            let value = match &json[name] {
+                serde_json::Value::String(s) => s.clone(),
+                other => other.to_string(),
+            };
+            let mut o = Options::default();
+            o.set(name, &value)
+                .unwrap_or_else(|e| panic!("{name}: {e}"));
+            assert_eq!(o, defaults, "{name}");
+        }
+        assert_eq!(json.as_object().unwrap().len(), Options::NAMES.len());
+    }
+
+    #[test]
+    fn bad_values_are_refused() {
+        let mut o = Options::default();
+        assert!(o
+            .set("method", "tukey")
+            .unwrap_err()
+            .contains("unknown method"));
+        assert!(o.set("soft_a", "x").is_err());
+        assert!(o.set("flag_below", "2").is_err());
+        assert!(o
+            .set("no_such", "1")
+            .unwrap_err()
+            .contains("unknown option"));
+    }
+}

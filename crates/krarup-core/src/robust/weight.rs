@@ -1,0 +1,112 @@
+//! The Danish weight function (SPEC.md section 2) and the Lp weights (section 8).
+
+/// Constants of one phase of the weight function.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WeightFunction {
+    /// Factor k on the standardized residual in the exponential.
+    pub k: f64,
+    /// Exponent a.
+    pub a: f64,
+    /// Above this u the polynomial tail replaces the exponential.
+    pub u_poly: f64,
+    /// Below this u the weight is exactly one.
+    pub u_one: f64,
+    /// Coefficient of the exponential (0.05 in the paper).
+    pub exp_coefficient: f64,
+    /// Numerator of the polynomial tail (0.0225 in the paper).
+    pub poly_coefficient: f64,
+    /// Keep the exponential beyond `u_poly` instead of the polynomial.
+    pub continuous_tail: bool,
+}
+
+impl WeightFunction {
+    /// The weight reduction p(u) for a standardized residual u >= 0.
+    pub fn weight(&self, u: f64) -> f64 {
+        if u.is_nan() {
+            return 0.0;
+        }
+        if u < self.u_one {
+            1.0
+        } else if u <= self.u_poly || self.continuous_tail {
+            (-self.exp_coefficient * (self.k * u).powf(self.a)).exp()
+        } else {
+            self.poly_coefficient / u.powi(4)
+        }
+    }
+}
+
+/// The Lp-norm weight of SPEC.md section 8 for `t = sqrt(ap) r / sigma_ref` in iteration `i` (from 1).
+pub fn lp_weight(t: f64, norm: f64, iteration: usize) -> f64 {
+    let floor = 10f64.powi(-(iteration.min(300) as i32));
+    t.max(floor).powf(norm - 2.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn drastic(continuous_tail: bool) -> WeightFunction {
+        WeightFunction {
+            k: 1.0,
+            a: 4.4,
+            u_poly: 3.2,
+            u_one: 1.0,
+            exp_coefficient: 0.05,
+            poly_coefficient: 0.0225,
+            continuous_tail,
+        }
+    }
+
+    fn soft(continuous_tail: bool) -> WeightFunction {
+        WeightFunction {
+            k: 0.6,
+            a: 6.0,
+            u_poly: 6.0,
+            ..drastic(continuous_tail)
+        }
+    }
+
+    fn close(a: f64, b: f64, rel: f64) -> bool {
+        (a - b).abs() <= rel * b.abs()
+    }
+
+    #[test]
+    fn drastic_table_of_spec() {
+        let f = drastic(false);
+        assert_eq!(f.weight(0.99), 1.0);
+        assert!(close(f.weight(1.0), 0.951229, 1e-6));
+        assert!(close(f.weight(2.0), 0.347981, 1e-6));
+        assert!(close(f.weight(3.2), 2.36654e-4, 1e-5));
+        assert!(close(f.weight(3.2000001), 2.14577e-4, 1e-5));
+    }
+
+    #[test]
+    fn soft_table_of_spec() {
+        let f = soft(false);
+        assert!(close(f.weight(1.0), 0.997670, 1e-6));
+        assert!(close(f.weight(2.0), 0.861311, 1e-6));
+        assert!(close(f.weight(3.0), 0.182572, 1e-5));
+        assert!(close(f.weight(4.0), 7.08356e-5, 1e-5));
+        assert!(close(f.weight(6.0), 5.39e-48, 1e-2));
+        assert!(close(f.weight(6.01), 1.72459e-5, 1e-5));
+    }
+
+    #[test]
+    fn continuous_tail_keeps_the_exponential() {
+        let f = soft(true);
+        assert!(f.weight(6.01) < 1e-47);
+        let g = drastic(true);
+        assert!(close(
+            g.weight(3.3),
+            (-0.05f64 * 3.3f64.powf(4.4)).exp(),
+            1e-12
+        ));
+    }
+
+    #[test]
+    fn lp_weight_floors_small_residuals() {
+        assert!(close(lp_weight(0.5, 1.0, 1), 2.0, 1e-12));
+        assert!(close(lp_weight(0.0, 1.0, 2), 100.0, 1e-12));
+        assert!(close(lp_weight(4.0, 1.0, 3), 0.25, 1e-12));
+    }
+}
