@@ -367,15 +367,18 @@ def _pick_control(opt, rng, grid, rays, xyz, base, spacing):
     return role
 
 
-def _components(rng, size, sigma, count):
+def _components(rng, size, sigma, count, across_base=False):
     """A gross error vector of ``count`` components: one or all of them get
-    ``size * sigma`` with a random sign."""
+    ``size * sigma`` with a random sign. With ``across_base`` a single-component
+    image error goes into y: an error along the base (x) of a point seen in one
+    strip changes only its height and cannot be located, whatever the method."""
     signs = rng.choice([-1.0, 1.0], count)
-    mask = (
-        np.ones(count)
-        if count == 1 or rng.uniform() < 0.5
-        else np.eye(count)[rng.integers(count)]
-    )
+    if count == 1 or rng.uniform() < 0.5:
+        mask = np.ones(count)
+    elif across_base:
+        mask = np.array([0.0, 1.0])
+    else:
+        mask = np.eye(count)[rng.integers(count)]
     return signs * mask * size * sigma + 0.0  # + 0.0: no negative zeros
 
 
@@ -404,7 +407,7 @@ def _plant_errors(opt, rng, obs_pt, rays, role, names_pts, sigma_img):
     for p in image_points + two_ray_points:
         size = rng.uniform(opt["error_min"], opt["error_max"])
         obs = int(rng.choice(np.flatnonzero(obs_pt == p)))
-        vec = _components(rng, size, sigma_img, 2)
+        vec = _components(rng, size, sigma_img, 2, across_base=True)
         obs_delta[obs] = vec
         planted.append(
             {
@@ -424,6 +427,10 @@ def _plant_errors(opt, rng, obs_pt, rays, role, names_pts, sigma_img):
         for c, r in role.items()
         if r == "full" or (r == "height" and kind_opt != "xy")
     ]
+    # Errors go on the best-imaged control points: on a point seen in one strip
+    # only, a control error and an error of its rays can be told apart only weakly.
+    most = max((rays[c] for c in ctrl), default=0)
+    ctrl = [c for c in ctrl if rays[c] >= min(most, 5)]
     for p in choose(sorted(ctrl), opt["control_errors"], "control errors"):
         if role[p] == "height" or kind_opt == "z":
             kind = "control_z"

@@ -1,0 +1,66 @@
+//! The one place where core errors become Python exceptions.
+
+use pyo3::create_exception;
+use pyo3::exceptions::PyException;
+use pyo3::prelude::*;
+
+create_exception!(
+    _krarup,
+    KrarupError,
+    PyException,
+    "Base class of krarup's errors."
+);
+create_exception!(
+    _krarup,
+    InputError,
+    KrarupError,
+    "Bad input: the message names file, line and field."
+);
+create_exception!(
+    _krarup,
+    GeometryError,
+    KrarupError,
+    "A block that cannot be adjusted as it is (no datum, undetermined points)."
+);
+create_exception!(
+    _krarup,
+    OptionsError,
+    KrarupError,
+    "An unknown option or a value it cannot take."
+);
+create_exception!(
+    _krarup,
+    OutputError,
+    KrarupError,
+    "The results could not be written."
+);
+
+/// Convert a core error into the matching Python exception.
+pub fn to_py(err: krarup_core::Error) -> PyErr {
+    match err {
+        krarup_core::Error::Input(e) => {
+            let py_err = InputError::new_err(e.to_string());
+            Python::attach(|py| {
+                let value = py_err.value(py);
+                let _ = value.setattr("file", e.file.display().to_string());
+                let _ = value.setattr("line", e.line);
+                let _ = value.setattr("field", e.field.clone());
+            });
+            py_err
+        }
+        krarup_core::Error::Block(krarup_core::BlockError::Options(m)) => OptionsError::new_err(m),
+        krarup_core::Error::Block(e) => GeometryError::new_err(e.to_string()),
+        krarup_core::Error::Output(m) => OutputError::new_err(m),
+    }
+}
+
+/// Register the exceptions in the module.
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    let py = m.py();
+    m.add("KrarupError", py.get_type::<KrarupError>())?;
+    m.add("InputError", py.get_type::<InputError>())?;
+    m.add("GeometryError", py.get_type::<GeometryError>())?;
+    m.add("OptionsError", py.get_type::<OptionsError>())?;
+    m.add("OutputError", py.get_type::<OutputError>())?;
+    Ok(())
+}

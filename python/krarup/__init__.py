@@ -1,0 +1,79 @@
+"""krarup: bundle adjustment with automatic gross error detection by the Danish method.
+
+    >>> import krarup
+    >>> project = krarup.read_project("examples/demo")
+    >>> result = krarup.adjust(project)            # method from project.toml, default danish
+    >>> result.status, result.sigma0, len(result.gross_errors)
+    >>> result.write("results")
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+from krarup._krarup import (
+    OPTION_NAMES,
+    GeometryError,
+    InputError,
+    KrarupError,
+    OptionsError,
+    OutputError,
+    Project,
+    Result,
+    __version__,
+    default_options,
+)
+from krarup._krarup import adjust as _adjust
+from krarup._krarup import read_project as _read_project
+
+__all__ = [
+    "OPTION_NAMES",
+    "GeometryError",
+    "InputError",
+    "KrarupError",
+    "OptionsError",
+    "OutputError",
+    "Project",
+    "Result",
+    "__version__",
+    "adjust",
+    "default_options",
+    "read_project",
+]
+
+
+def read_project(path: str | Path) -> Project:
+    """Read a project: a folder holding project.toml, or the project.toml file itself."""
+    return _read_project(Path(path))
+
+
+def _option_text(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return str(value)
+
+
+def adjust(
+    project: Project | str | Path,
+    *,
+    method: str | None = None,
+    settings: Mapping[str, Any] | None = None,
+    threads: int | None = None,
+    progress: Callable[[dict], None] | None = None,
+) -> Result:
+    """Adjust a project and return its result.
+
+    `method` and `settings` (option name to value, as `--set` takes them) apply over the
+    options of project.toml; `threads` defaults to all cores; `progress` is called with a
+    dict (phase, iteration, sigma0, reduced, rejected, max_correction) after each iteration.
+    Not converging is a status of the result, not an exception; bad input raises InputError,
+    a block without datum or with undetermined points GeometryError.
+    """
+    if not isinstance(project, Project):
+        project = read_project(project)
+    pairs = [(k, _option_text(v)) for k, v in (settings or {}).items()]
+    if method is not None:
+        pairs.insert(0, ("method", method))
+    return _adjust(project, pairs, threads, progress)

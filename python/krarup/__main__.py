@@ -1,0 +1,7 @@
+"""`python -m krarup` runs the command line."""
+
+import sys
+
+from krarup.cli import main
+
+sys.exit(main())

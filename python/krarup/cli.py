@@ -1,0 +1,136 @@
+"""The `krarup` command: adjust, simulate, demo."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import krarup
+from krarup import simulate
+
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+DEMO = Path(__file__).parent / "examples" / "demo"
+
+
+def _settings(pairs: list[str]) -> dict[str, str]:
+    out = {}
+    for pair in pairs:
+        name, sep, value = pair.partition("=")
+        if not sep or not name.strip():
+            raise krarup.OptionsError(f"--set expects name=value, got '{pair}'")
+        out[name.strip()] = value.strip()
+    return out
+
+
+def _progress_printer(quiet: bool):
+    if quiet:
+        return None
+    print(f"{'phase':<14}{'iter':>5}{'sigma0':>14}{'reduced':>9}{'rejected':>9}{'max corr.':>12}")
+
+    def show(t: dict) -> None:
+        damped = "  (damped)" if t["damped"] else ""
+        print(
+            f"{t['phase']:<14}{t['iteration']:>5}{t['sigma0']:>14.6g}{t['reduced']:>9}"
+            f"{t['rejected']:>9}{t['max_correction']:>12.3g}{damped}",
+            flush=True,
+        )
+
+    return show
+
+
+def _summary(result: krarup.Result, out: Path | None, limit: int = 20) -> None:
+    gross = result.gross_errors
+    print(f"status: {result.status}   method: {result.method}   sigma0: {result.sigma0:.6g}"
+          f"   redundancy: {result.redundancy}")
+    if result.message:
+        print(f"message: {result.message}")
+    print(f"gross errors: {len(gross)}   unresolved points: {len(result.unresolved)}")
+    for g in gross[:limit]:
+        where = f"image {g['image']} point {g['point']}" if g["image"] else f"point {g['point']}"
+        print(f"  {g['kind']:<11} {where:<28} u = {g['u']:9.2f}   p = {g['p']:.2e}")
+    if len(gross) > limit:
+        print(f"  ... and {len(gross) - limit} more (see gross_errors.csv)")
+    if result.unresolved:
+        names = ", ".join(result.unresolved[:limit])
+        print(f"unresolved: {names}{' ...' if len(result.unresolved) > limit else ''}")
+    if out is not None:
+        print(f"results: {out}")
+
+
+def _run_adjust(project_path, out, method, settings, threads, quiet) -> tuple[int, krarup.Result]:
+    project = krarup.read_project(project_path)
+    for w in project.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    result = krarup.adjust(project, method=method, settings=settings, threads=threads,
+                           progress=_progress_printer(quiet))
+    result.write(out)
+    _summary(result, out)
+    ran = result.status in ("converged", "not_converged")
+    return (EXIT_OK if ran else EXIT_FAILED), result
+
+
+def cmd_adjust(args) -> int:
+    code, _ = _run_adjust(Path(args.project), Path(args.out), args.method,
+                          _settings(args.set), args.threads, args.quiet)
+    return code
+
+
+def cmd_demo(args) -> int:
+    out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="krarup-demo-"))
+    print(f"krarup demo: adjusting the bundled block {DEMO}")
+    code, result = _run_adjust(DEMO, out, args.method, {}, args.threads, args.quiet)
+    truth = json.loads((DEMO / "truth.json").read_text())
+    planted = {(e["kind"], e["image"] or "", str(e["point"])) for e in truth["errors"]}
+    found = {(g["kind"], g["image"] or "", g["point"]) for g in result.gross_errors}
+    print(f"planted gross errors: {len(planted)}; found by {result.method}: "
+          f"{len(planted & found)}; flagged beyond the planted ones: {len(found - planted)}")
+    for kind, image, point in sorted(planted - found):
+        print(f"  not flagged: {kind} image {image or '-'} point {point}")
+    return code
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="krarup", description=__doc__)
+    parser.add_argument("--version", action="version", version=krarup.__version__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("adjust", help="adjust a project and write the results folder")
+    p.add_argument("project", help="a folder holding project.toml, or the file itself")
+    p.add_argument("--out", required=True, help="results folder")
+    p.add_argument("--method", help="danish | least_squares | lp")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="set an option (repeatable); see docs/method.md")
+    p.add_argument("--threads", type=int, help="worker threads (default: all cores)")
+    p.add_argument("--quiet", action="store_true", help="no per-iteration lines")
+    p.set_defaults(func=cmd_adjust)
+
+    p = sub.add_parser("simulate", help="write a synthetic aerial block with planted errors")
+    simulate.add_arguments(p)
+    p.set_defaults(func=simulate.run_from_args)
+
+    p = sub.add_parser("demo", help="adjust the bundled example block and report")
+    p.add_argument("--out", help="results folder (default: a new temporary folder)")
+    p.add_argument("--method", help="danish | least_squares | lp")
+    p.add_argument("--threads", type=int)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (krarup.InputError, krarup.GeometryError, krarup.OptionsError) as e:
+        print(f"krarup: error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except krarup.OutputError as e:
+        print(f"krarup: error: {e}", file=sys.stderr)
+        return EXIT_FAILED
+
+
+if __name__ == "__main__":
+    sys.exit(main())
