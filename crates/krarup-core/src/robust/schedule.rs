@@ -514,3 +514,177 @@ fn finish<M: Model>(runner: Runner<'_, M>, outcome: Result<bool, ModelFailure>) 
         resolved,
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Repeated measurements of one unknown: the simplest model the schedule can drive.
+    struct Mean {
+        obs: Vec<f64>,
+        x: f64,
+        groups: Vec<GroupInfo>,
+    }
+
+    impl Mean {
+        fn new(obs: Vec<f64>) -> Self {
+            let groups = vec![
+                GroupInfo {
+                    kind: GroupKind::Other,
+                    components: 1,
+                    ap: 1.0,
+                    rays: 0
+                };
+                obs.len()
+            ];
+            Mean {
+                obs,
+                x: 0.0,
+                groups,
+            }
+        }
+    }
+
+    impl Model for Mean {
+        fn groups(&self) -> &[GroupInfo] {
+            &self.groups
+        }
+        fn sigma_ref(&self) -> f64 {
+            1.0
+        }
+        fn free_unknowns(&self) -> usize {
+            1
+        }
+        fn length_scale(&self) -> f64 {
+            1.0
+        }
+        fn residuals(&self, out: &mut [f64]) {
+            for (o, l) in out.iter_mut().zip(&self.obs) {
+                *o = l - self.x;
+            }
+        }
+        fn step(
+            &mut self,
+            weights: &[f64],
+            _p: &[f64],
+            residuals: &mut [f64],
+        ) -> Result<StepReport, ModelFailure> {
+            let w: f64 = weights.iter().sum();
+            let dx = weights
+                .iter()
+                .zip(residuals.iter())
+                .map(|(w, v)| w * v)
+                .sum::<f64>()
+                / w;
+            self.x += dx;
+            self.residuals(residuals);
+            Ok(StepReport {
+                max_correction: dx.abs(),
+                damped: false,
+            })
+        }
+        fn resolved(&self, _p: &[f64]) -> Vec<bool> {
+            vec![true]
+        }
+    }
+
+    fn sample() -> Vec<f64> {
+        // Deterministic "noise" of sigma about 1 around 100, and one blunder of 25.
+        let mut obs: Vec<f64> = (0..40)
+            .map(|i| 100.0 + ((i * 37 % 17) as f64 - 8.0) / 4.9)
+            .collect();
+        obs[7] += 25.0;
+        obs
+    }
+
+    #[test]
+    fn least_squares_flags_nothing_and_danish_finds_the_blunder() {
+        let opts = Options {
+            method: Method::LeastSquares,
+            ..Options::default()
+        };
+        let mut m = Mean::new(sample());
+        let ls = run_schedule(&mut m, &opts, &mut |_| {});
+        assert_eq!(ls.status, Status::Converged);
+        assert!(ls.gross.iter().all(|g| !g));
+        assert!(ls.sigma0 > 3.0, "least squares sigma0 {}", ls.sigma0);
+
+        let mut m = Mean::new(sample());
+        let d = run_schedule(&mut m, &Options::default(), &mut |_| {});
+        assert_eq!(d.status, Status::Converged);
+        let flagged: Vec<usize> = (0..40).filter(|&i| d.gross[i]).collect();
+        assert_eq!(flagged, vec![7]);
+        assert!(
+            d.sigma0 < 1.3 && d.sigma0 > 0.7,
+            "danish sigma0 {}",
+            d.sigma0
+        );
+        assert!((m.x - 100.0).abs() < 0.5);
+        // Residual of the blunder estimates its size.
+        assert!((d.residuals[7] - 25.0).abs() < 1.0);
+        assert_eq!(d.redundancy, 39 - 1);
+    }
+
+    #[test]
+    fn trace_follows_the_phases() {
+        let mut m = Mean::new(sample());
+        let d = run_schedule(&mut m, &Options::default(), &mut |_| {});
+        let phases: Vec<Phase> = d.trace.iter().map(|t| t.phase).collect();
+        let ls = phases
+            .iter()
+            .take_while(|&&p| p == Phase::LeastSquares)
+            .count();
+        let dr = phases[ls..]
+            .iter()
+            .take_while(|&&p| p == Phase::Drastic)
+            .count();
+        assert!((1..=3).contains(&ls));
+        assert!((2..=3).contains(&dr));
+        assert!(phases[ls + dr..].iter().all(|&p| p == Phase::Soft));
+        let entering = d.trace[ls - 1].sigma0;
+        let after_two = d.trace[ls + 1].sigma0;
+        assert_eq!(dr == 3, after_two < 0.8 * entering);
+        for (k, t) in d.trace.iter().enumerate() {
+            let first = k == 0 || d.trace[k - 1].phase != t.phase;
+            assert_eq!(t.iteration == 1, first);
+        }
+    }
+
+    #[test]
+    fn sigma0_excludes_rejected_groups_and_counts_redundancy() {
+        let groups = vec![
+            GroupInfo {
+                kind: GroupKind::Image,
+                components: 2,
+                ap: 1.0,
+                rays: 4
+            };
+            3
+        ];
+        let g = Groups {
+            info: &groups,
+            offsets: vec![0, 2, 4, 6],
+        };
+        let v = [1.0, 1.0, 2.0, 0.0, 30.0, 30.0];
+        let p = [1.0, 0.5, 0.01];
+        let opts = Options::default();
+        let (s, red) = g.sigma0(&v, &p, &opts, true, 1);
+        assert_eq!(red, 3);
+        assert!((s - ((2.0 + 0.5 * 4.0) / 3.0f64).sqrt()).abs() < 1e-15);
+        let (s, _) = g.sigma0(&v, &p, &opts, false, 1);
+        assert!((s - ((2.0 + 4.0) / 3.0f64).sqrt()).abs() < 1e-15);
+    }
+
+    #[test]
+    fn lp_method_flags_relative_to_the_a_priori_sigma() {
+        let opts = Options {
+            method: Method::Lp,
+            ..Options::default()
+        };
+        let mut m = Mean::new(sample());
+        let d = run_schedule(&mut m, &opts, &mut |_| {});
+        assert!(d.trace.iter().any(|t| t.phase == Phase::Lp));
+        let flagged: Vec<usize> = (0..40).filter(|&i| d.gross[i]).collect();
+        assert_eq!(flagged, vec![7]);
+    }
+}

@@ -66,8 +66,9 @@ mod tests {
         }
     }
 
+    /// SPEC.md prints six significant digits: allow half a unit in the last one.
     fn close(a: f64, b: f64, rel: f64) -> bool {
-        (a - b).abs() <= rel * b.abs()
+        (a - b).abs() <= rel.max(5e-6) * b.abs()
     }
 
     #[test]
