@@ -36,6 +36,7 @@ import math
 import os
 import platform
 import resource
+import shlex
 import shutil
 import sys
 import tempfile
@@ -185,6 +186,8 @@ def run_size(images: int, workdir: Path, seed: int, threads: int, repeat: int) -
     iterations = len(dan.trace)
     parts = {k: float(t[k]) for k in ("evaluation", "schur", "factorization")}
     parts["other"] = dan_seconds - sum(parts.values())
+    ls_parts = {k: float(ls.timings[k]) for k in ("evaluation", "schur", "factorization")}
+    ls_parts["other"] = ls_seconds - sum(ls_parts.values())
     return {
         "images": counts["images"],
         "strips": options["strips"],
@@ -206,12 +209,14 @@ def run_size(images: int, workdir: Path, seed: int, threads: int, repeat: int) -
             "status": dan.status,
             "sigma0": dan.sigma0,
             "phases": [e["phase"] for e in dan.trace],
+            "trace": dan.trace,
             "errors": score_errors(truth["errors"], dan.gross_errors),
         },
         "least_squares": {
             "seconds": ls_seconds,
             "iterations": len(ls.trace),
             "solves": int(ls.timings["solves"]),
+            "parts": ls_parts,
             "status": ls.status,
             "sigma0": ls.sigma0,
         },
@@ -272,6 +277,10 @@ def print_size(r: dict, threads: int) -> None:
             "least_squares",
             f"{ls['seconds']:.3f} s wall, {ls['iterations']} iterations, {ls['status']}, "
             f"sigma0 {ls['sigma0']:.6g}",
+        ),
+        (
+            "  split",
+            ", ".join(f"{k} {v:.3f} s" for k, v in ls["parts"].items()),
         ),
         ("danish / LS", f"{r['ratio_danish_least_squares']:.2f}"),
         ("peak memory", f"{r['peak_rss_mib']:.0f} MiB (process ru_maxrss so far)"),
@@ -388,7 +397,7 @@ def main(argv: list[str] | None = None) -> int:
         r = goal_record(records)
         report = {
             "date": datetime.datetime.now().isoformat(timespec="seconds"),
-            "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+            "command": shlex.join(["python", *sys.argv]),
             "krarup": krarup.__version__,
             "machine": platform.machine(),
             "cpus": os.cpu_count(),

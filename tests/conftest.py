@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pytest
 from helpers import STANDARD_SEEDS, make_exact, small_block
-
 from krarup.simulate import simulate
 
 
@@ -33,8 +32,15 @@ def pixel_block(blocks_dir):
 @pytest.fixture(scope="session")
 def clean_block(blocks_dir):
     """A noisy block without planted errors (2 x 6 images)."""
-    return _sim(blocks_dir / "clean", 21, strips=2, images_per_strip=6, image_errors=0,
-                two_ray_errors=0, control_errors=0)
+    return _sim(
+        blocks_dir / "clean",
+        21,
+        strips=2,
+        images_per_strip=6,
+        image_errors=0,
+        two_ray_errors=0,
+        control_errors=0,
+    )
 
 
 @pytest.fixture(scope="session")
@@ -42,8 +48,16 @@ def exact_block(blocks_dir):
     """A noise-free block without errors, observations and control at full precision,
     approximations perturbed (the simulator's default)."""
     folder = blocks_dir / "exact"
-    simulate(folder, seed=7, strips=2, images_per_strip=6, noise=False, image_errors=0,
-             two_ray_errors=0, control_errors=0)
+    simulate(
+        folder,
+        seed=7,
+        strips=2,
+        images_per_strip=6,
+        noise=False,
+        image_errors=0,
+        two_ray_errors=0,
+        control_errors=0,
+    )
     make_exact(folder)
     return folder
 

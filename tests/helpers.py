@@ -5,11 +5,9 @@ from __future__ import annotations
 import csv
 import json
 import shutil
-import tomllib
 from pathlib import Path
 
 import numpy as np
-
 from krarup.simulate import project_points, simulate
 
 EO = ("X0", "Y0", "Z0", "omega", "phi", "kappa")
@@ -17,8 +15,13 @@ EO = ("X0", "Y0", "Z0", "omega", "phi", "kappa")
 #: 10 image errors on >= 3-ray points, 1 on a two-ray point, 1 control error)
 STANDARD_SEEDS = (1, 2, 3)
 #: a small block for the tests that only need a valid project
-SMALL = {"strips": 2, "images_per_strip": 4, "image_errors": 2, "two_ray_errors": 0,
-         "control_errors": 0}
+SMALL = {
+    "strips": 2,
+    "images_per_strip": 4,
+    "image_errors": 2,
+    "two_ray_errors": 0,
+    "control_errors": 0,
+}
 
 
 def rows(path: Path) -> list[dict]:
@@ -31,13 +34,17 @@ def truth_of(folder: Path) -> dict:
 
 
 def truth_points(folder: Path) -> dict[str, np.ndarray]:
-    return {r["point"]: np.array([float(r[k]) for k in "XYZ"])
-            for r in rows(Path(folder) / "truth_points.csv")}
+    return {
+        r["point"]: np.array([float(r[k]) for k in "XYZ"])
+        for r in rows(Path(folder) / "truth_points.csv")
+    }
 
 
 def truth_images(folder: Path) -> dict[str, np.ndarray]:
-    return {r["image"]: np.array([float(r[k]) for k in EO])
-            for r in rows(Path(folder) / "truth_images.csv")}
+    return {
+        r["image"]: np.array([float(r[k]) for k in EO])
+        for r in rows(Path(folder) / "truth_images.csv")
+    }
 
 
 def planted(truth: dict) -> set[tuple[str, str, str]]:
@@ -47,8 +54,11 @@ def planted(truth: dict) -> set[tuple[str, str, str]]:
 
 def planted_many_rays(truth: dict) -> set[tuple[str, str, str]]:
     """Planted errors that the method must find: image errors on >= 3-ray points, control."""
-    return {(e["kind"], e["image"] or "", str(e["point"])) for e in truth["errors"]
-            if e["kind"] != "image" or e["rays"] >= 3}
+    return {
+        (e["kind"], e["image"] or "", str(e["point"]))
+        for e in truth["errors"]
+        if e["kind"] != "image" or e["rays"] >= 3
+    }
 
 
 def planted_two_ray_points(truth: dict) -> set[str]:
@@ -83,11 +93,13 @@ def make_exact(folder: Path) -> None:
     which is not exact enough for a 1e-6 m comparison."""
     folder = Path(folder)
     tp, ti = truth_points(folder), truth_images(folder)
-    cam = tomllib.loads((folder / "project.toml").read_text())["camera"][0]
+    cam = truth_of(folder)["camera"]
     obs = rows(folder / "observations.csv")
-    xy = project_points(np.array([ti[o["image"]] for o in obs]),
-                        (cam["principal_distance"], *cam["principal_point"]),
-                        np.array([tp[o["point"]] for o in obs]))
+    xy = project_points(
+        np.array([ti[o["image"]] for o in obs]),
+        (cam["principal_distance"], *cam["principal_point"]),
+        np.array([tp[o["point"]] for o in obs]),
+    )
     lines = ["image,point,x,y"]
     lines += [f"{o['image']},{o['point']},{float(x)!r},{float(y)!r}" for o, (x, y) in zip(obs, xy)]
     (folder / "observations.csv").write_text("\n".join(lines) + "\n")
@@ -112,5 +124,6 @@ def soft_weight(u: np.ndarray) -> np.ndarray:
     """SPEC.md section 2, soft phase, as published (k = 0.6, a = 6, polynomial above 6)."""
     u = np.asarray(u, dtype=float)
     with np.errstate(divide="ignore", over="ignore"):
-        return np.where(u < 1.0, 1.0,
-                        np.where(u <= 6.0, np.exp(-0.05 * (0.6 * u) ** 6), 0.0225 / u**4))
+        return np.where(
+            u < 1.0, 1.0, np.where(u <= 6.0, np.exp(-0.05 * (0.6 * u) ** 6), 0.0225 / u**4)
+        )

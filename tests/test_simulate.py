@@ -3,11 +3,11 @@
 import argparse
 import csv
 import json
-import tomllib
 from collections import Counter
 
 import numpy as np
 import pytest
+import tomllib
 from krarup.simulate import (
     add_arguments,
     project_points,
@@ -30,10 +30,7 @@ def read_block(folder):
         r["image"]: [float(r[k]) for k in ("X0", "Y0", "Z0", "omega", "phi", "kappa")]
         for r in rows(folder / "truth_images.csv")
     }
-    pts = {
-        r["point"]: [float(r[k]) for k in "XYZ"]
-        for r in rows(folder / "truth_points.csv")
-    }
+    pts = {r["point"]: [float(r[k]) for k in "XYZ"] for r in rows(folder / "truth_points.csv")}
     obs = rows(folder / "observations.csv")
     project = tomllib.loads((folder / "project.toml").read_text())
     cam = project["camera"][0]
@@ -93,9 +90,7 @@ def test_planted_errors_are_the_only_differences(tmp_path):
     assert noisy["errors"] == truth["errors"]
     obs, observed, computed, pts, control, _ = read_block(tmp_path / "b")
     diff = observed - computed
-    errors = {
-        (e["image"], e["point"]): e for e in truth["errors"] if e["kind"] == "image"
-    }
+    errors = {(e["image"], e["point"]): e for e in truth["errors"] if e["kind"] == "image"}
     assert len(errors) == SMALL["image_errors"] + SMALL["two_ray_errors"]
     for o, d in zip(obs, diff):
         e = errors.get((o["image"], o["point"]))
@@ -104,12 +99,14 @@ def test_planted_errors_are_the_only_differences(tmp_path):
     for e in truth["errors"]:
         assert e["rays"] == rays[e["point"]]
         assert 20 <= e["size_sigma"] <= 60
-        assert np.isclose(np.abs(e["error"]).max(), e["size_sigma"] * e["sigma"])
+        size = e["size_sigma"] * e["sigma"]
+        if e["rays"] == 2:  # across the base: r = sqrt((ex^2 + ey^2) / 2) is the size
+            assert np.isclose(np.sqrt(np.mean(np.square(e["error"]))), size)
+        else:
+            assert np.isclose(np.abs(e["error"]).max(), size)
     assert sorted(e["rays"] == 2 for e in errors.values()) == [False] * 3 + [True]
     assert min(e["rays"] for e in errors.values() if e["rays"] != 2) >= 3
-    assert len({e["point"] for e in truth["errors"]}) == len(
-        truth["errors"]
-    )  # one per point
+    assert len({e["point"] for e in truth["errors"]}) == len(truth["errors"])  # one per point
     (ctrl_err,) = [e for e in truth["errors"] if e["kind"] != "image"]
     (row,) = [r for r in control if r["point"] == ctrl_err["point"]]
     delta = np.array([float(row[k]) for k in "XYZ"]) - pts[row["point"]]
@@ -128,9 +125,7 @@ def test_rays_control_and_datum(tmp_path):
     rays = Counter(o["point"] for o in obs)
     hist = Counter(rays.values())
     assert truth["ray_histogram"] == {str(k): v for k, v in sorted(hist.items())}
-    assert (
-        hist[2] > 0 and sum(v for k, v in hist.items() if k >= 3) > 0 and min(hist) >= 2
-    )
+    assert hist[2] > 0 and sum(v for k, v in hist.items() if k >= 3) > 0 and min(hist) >= 2
     assert all(rays[r["point"]] >= 2 for r in control)
     used = [r for r in control if r["check"] == "0"]
     assert sum(r["sigma_xy"] != "" for r in used) >= 4  # corners at least
@@ -178,17 +173,13 @@ def test_pixel_units_scale_the_millimetre_block(tmp_path):
 
 
 def test_approximations_and_points(tmp_path):
-    simulate(
-        tmp_path / "a", seed=3, exact_approximations=True, write_points=True, **SMALL
-    )
+    simulate(tmp_path / "a", seed=3, exact_approximations=True, write_points=True, **SMALL)
     simulate(tmp_path / "b", seed=3, **SMALL)
     truth = rows(tmp_path / "a" / "truth_images.csv")
     cols = ("X0", "Y0", "Z0", "omega", "phi", "kappa")
     for name, atol in (("a", 1e-4), ("b", 20.0)):
         approx = rows(tmp_path / name / "images.csv")
-        d = np.array(
-            [[float(r[k]) - float(t[k]) for k in cols] for r, t in zip(approx, truth)]
-        )
+        d = np.array([[float(r[k]) - float(t[k]) for k in cols] for r, t in zip(approx, truth)])
         assert np.abs(d).max() < atol
         assert name == "a" or np.abs(d[:, :3]).max() > 0.1
     assert (
@@ -219,9 +210,7 @@ def test_command_line(tmp_path, capsys):
     )
     assert run_from_args(args) == 0
     lines = capsys.readouterr().out.strip().splitlines()
-    assert (
-        len(lines) == 2 and "8 images" in lines[0] and str(tmp_path / "c") in lines[1]
-    )
+    assert len(lines) == 2 and "8 images" in lines[0] and str(tmp_path / "c") in lines[1]
     truth = json.loads((tmp_path / "c" / "truth.json").read_text())
     assert truth["seed"] == 7 and truth["options"]["noise"] is False
     assert truth["counts"]["image_errors"] == 2

@@ -1,10 +1,10 @@
 """krarup: bundle adjustment with automatic gross error detection by the Danish method.
 
-    >>> import krarup
-    >>> project = krarup.read_project("examples/demo")
-    >>> result = krarup.adjust(project)            # method from project.toml, default danish
-    >>> result.status, result.sigma0, len(result.gross_errors)
-    >>> result.write("results")
+>>> import krarup
+>>> project = krarup.read_project("examples/demo")
+>>> result = krarup.adjust(project)            # method from project.toml, default danish
+>>> result.status, result.sigma0, len(result.gross_errors)
+>>> result.write("results")
 """
 
 from __future__ import annotations

@@ -43,8 +43,10 @@ def _progress_printer(quiet: bool):
 
 def _summary(result: krarup.Result, out: Path | None, limit: int = 20) -> None:
     gross = result.gross_errors
-    print(f"status: {result.status}   method: {result.method}   sigma0: {result.sigma0:.6g}"
-          f"   redundancy: {result.redundancy}")
+    print(
+        f"status: {result.status}   method: {result.method}   sigma0: {result.sigma0:.6g}"
+        f"   redundancy: {result.redundancy}"
+    )
     if result.message:
         print(f"message: {result.message}")
     print(f"gross errors: {len(gross)}   unresolved points: {len(result.unresolved)}")
@@ -64,8 +66,13 @@ def _run_adjust(project_path, out, method, settings, threads, quiet) -> tuple[in
     project = krarup.read_project(project_path)
     for w in project.warnings:
         print(f"warning: {w}", file=sys.stderr)
-    result = krarup.adjust(project, method=method, settings=settings, threads=threads,
-                           progress=_progress_printer(quiet))
+    result = krarup.adjust(
+        project,
+        method=method,
+        settings=settings,
+        threads=threads,
+        progress=_progress_printer(quiet),
+    )
     result.write(out)
     _summary(result, out)
     ran = result.status in ("converged", "not_converged")
@@ -73,8 +80,14 @@ def _run_adjust(project_path, out, method, settings, threads, quiet) -> tuple[in
 
 
 def cmd_adjust(args) -> int:
-    code, _ = _run_adjust(Path(args.project), Path(args.out), args.method,
-                          _settings(args.set), args.threads, args.quiet)
+    code, _ = _run_adjust(
+        Path(args.project),
+        Path(args.out),
+        args.method,
+        _settings(args.set),
+        args.threads,
+        args.quiet,
+    )
     return code
 
 
@@ -85,8 +98,10 @@ def cmd_demo(args) -> int:
     truth = json.loads((DEMO / "truth.json").read_text())
     planted = {(e["kind"], e["image"] or "", str(e["point"])) for e in truth["errors"]}
     found = {(g["kind"], g["image"] or "", g["point"]) for g in result.gross_errors}
-    print(f"planted gross errors: {len(planted)}; found by {result.method}: "
-          f"{len(planted & found)}; flagged beyond the planted ones: {len(found - planted)}")
+    print(
+        f"planted gross errors: {len(planted)}; found by {result.method}: "
+        f"{len(planted & found)}; flagged beyond the planted ones: {len(found - planted)}"
+    )
     for kind, image, point in sorted(planted - found):
         print(f"  not flagged: {kind} image {image or '-'} point {point}")
     return code
@@ -101,8 +116,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("project", help="a folder holding project.toml, or the file itself")
     p.add_argument("--out", required=True, help="results folder")
     p.add_argument("--method", help="danish | least_squares | lp")
-    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                   help="set an option (repeatable); see docs/method.md")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="set an option (repeatable); see docs/method.md",
+    )
     p.add_argument("--threads", type=int, help="worker threads (default: all cores)")
     p.add_argument("--quiet", action="store_true", help="no per-iteration lines")
     p.set_defaults(func=cmd_adjust)

@@ -121,9 +121,7 @@ def rotation_matrix(omega, phi, kappa):
 
     Returns an array of shape ``broadcast_shape + (3, 3)``.
     """
-    w, p, k = np.broadcast_arrays(
-        *(np.asarray(a, dtype=float) for a in (omega, phi, kappa))
-    )
+    w, p, k = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (omega, phi, kappa)))
     one, zero = np.ones_like(w), np.zeros_like(w)
 
     def mat(rows):
@@ -179,9 +177,7 @@ def project_points(eo, camera, xyz, angle_unit="gon"):
     """
     c, x0, y0 = _camera_tuple(camera)
     u = image_space(eo, xyz, angle_unit)
-    return np.stack(
-        [x0 - c * u[..., 0] / u[..., 2], y0 - c * u[..., 1] / u[..., 2]], axis=-1
-    )
+    return np.stack([x0 - c * u[..., 0] / u[..., 2], y0 - c * u[..., 1] / u[..., 2]], axis=-1)
 
 
 # ---------------------------------------------------------------------------
@@ -191,9 +187,7 @@ def project_points(eo, camera, xyz, angle_unit="gon"):
 def _options(options):
     unknown = sorted(set(options) - set(DEFAULTS))
     if unknown:
-        raise TypeError(
-            f"unknown simulate option(s) {unknown}; valid: {sorted(DEFAULTS)}"
-        )
+        raise TypeError(f"unknown simulate option(s) {unknown}; valid: {sorted(DEFAULTS)}")
     opt = {**DEFAULTS, **options}
     if opt["image_unit"] not in ("mm", "px"):
         raise ValueError(f"image_unit must be 'mm' or 'px', not {opt['image_unit']!r}")
@@ -202,9 +196,7 @@ def _options(options):
     if opt["strips"] < 1 or opt["images_per_strip"] < 2:
         raise ValueError("need strips >= 1 and images_per_strip >= 2")
     if not 0.5 < opt["forward_overlap"] < 1.0:
-        raise ValueError(
-            "forward_overlap must be in (0.5, 1) for the standard positions"
-        )
+        raise ValueError("forward_overlap must be in (0.5, 1) for the standard positions")
     if not 0.0 < opt["side_overlap"] < 1.0:
         raise ValueError("side_overlap must be in (0, 1)")
     if opt["points_per_position"] < 1:
@@ -290,8 +282,7 @@ def _observe(opt, eo, xyz):
     img_idx, pt_idx, coords = [], [], []
     for m in range(len(eo)):
         near = np.flatnonzero(
-            (np.abs(xyz[:, 0] - eo[m, 0]) < reach)
-            & (np.abs(xyz[:, 1] - eo[m, 1]) < reach)
+            (np.abs(xyz[:, 0] - eo[m, 0]) < reach) & (np.abs(xyz[:, 1] - eo[m, 1]) < reach)
         )
         u = image_space(eo[m], xyz[near])
         front = u[:, 2] < 0
@@ -339,9 +330,7 @@ def _pick_control(opt, rng, grid, rays, xyz, base, spacing):
         for j in (0, n - 1):
             take(j, k, "full")
     # height control inside the block, on the interior side-lap lines
-    inner_j = [
-        j for j in _even_steps(0, n - 1, opt["height_control_spacing"]) if 0 < j < n - 1
-    ]
+    inner_j = [j for j in _even_steps(0, n - 1, opt["height_control_spacing"]) if 0 < j < n - 1]
     if not inner_j and n >= 3:
         inner_j = [n // 2]
     inner_k = list(range(2, kmax, 2)) or [1]
@@ -349,9 +338,7 @@ def _pick_control(opt, rng, grid, rays, xyz, base, spacing):
         for j in inner_j:
             take(j, k, "height")
     # check points: interior, >= 3 rays, spread out by farthest-point sampling
-    interior = (
-        (grid[:, 0] > 0) & (grid[:, 0] < n - 1) & (grid[:, 1] > 0) & (grid[:, 1] < kmax)
-    )
+    interior = (grid[:, 0] > 0) & (grid[:, 0] < n - 1) & (grid[:, 1] > 0) & (grid[:, 1] < kmax)
     cand = [c for c in np.flatnonzero(interior & (rays >= 3)) if c not in role]
     chosen = []
     if cand and opt["check_points"] > 0:
@@ -382,20 +369,27 @@ def _components(rng, size, sigma, count, across_base=False):
     return signs * mask * size * sigma + 0.0  # + 0.0: no negative zeros
 
 
-def _plant_errors(opt, rng, obs_pt, rays, role, names_pts, sigma_img):
+def _across_base(obs, obs_pt, obs_img, eo):
+    """Unit vector in the image of ``obs`` perpendicular to the base towards the other
+    image of its two-ray point: an error along the base only moves the point in depth."""
+    other = [int(k) for k in np.flatnonzero(obs_pt == obs_pt[obs]) if k != obs]
+    e1, e2 = eo[obs_img[obs]], eo[obs_img[other[0]]]
+    b = image_space(e1, np.asarray(e2[:3], dtype=float))
+    d = np.array([-b[1], b[0]])
+    return d / np.linalg.norm(d)
+
+
+def _plant_errors(opt, rng, obs_pt, rays, role, names_pts, sigma_img, images):
     """Choose and size the planted errors; returns (list of dicts, obs deltas)."""
+    obs_img, eo = images
     used = set()  # points that already carry an error
     planted, obs_delta, ctrl_delta = [], {}, {}
 
     def choose(cands, count, what, exclude=()):
         cands = [c for c in cands if c not in used and c not in exclude]
         if count > len(cands):
-            raise ValueError(
-                f"cannot plant {count} {what}: only {len(cands)} candidate points"
-            )
-        picks = (
-            [int(c) for c in rng.choice(cands, count, replace=False)] if count else []
-        )
+            raise ValueError(f"cannot plant {count} {what}: only {len(cands)} candidate points")
+        picks = [int(c) for c in rng.choice(cands, count, replace=False)] if count else []
         used.update(picks)
         return picks
 
@@ -408,6 +402,10 @@ def _plant_errors(opt, rng, obs_pt, rays, role, names_pts, sigma_img):
         size = rng.uniform(opt["error_min"], opt["error_max"])
         obs = int(rng.choice(np.flatnonzero(obs_pt == p)))
         vec = _components(rng, size, sigma_img, 2, across_base=True)
+        if rays[p] == 2:
+            # same r = size * sigma, in the one direction a two-ray point can reveal
+            sign = rng.choice([-1.0, 1.0])
+            vec = sign * np.sqrt(2.0) * size * sigma_img * _across_base(obs, obs_pt, obs_img, eo)
         obs_delta[obs] = vec
         planted.append(
             {
@@ -422,11 +420,7 @@ def _plant_errors(opt, rng, obs_pt, rays, role, names_pts, sigma_img):
         )
 
     kind_opt = opt["control_error_kind"]
-    ctrl = [
-        c
-        for c, r in role.items()
-        if r == "full" or (r == "height" and kind_opt != "xy")
-    ]
+    ctrl = [c for c, r in role.items() if r == "full" or (r == "height" and kind_opt != "xy")]
     # Errors go on the best-imaged control points: on a point seen in one strip
     # only, a control error and an error of its rays can be told apart only weakly.
     most = max((rays[c] for c in ctrl), default=0)
@@ -435,12 +429,8 @@ def _plant_errors(opt, rng, obs_pt, rays, role, names_pts, sigma_img):
         if role[p] == "height" or kind_opt == "z":
             kind = "control_z"
         else:
-            kind = (
-                "control_xy" if kind_opt == "xy" or rng.uniform() < 0.5 else "control_z"
-            )
-        sigma = (
-            opt["sigma_control_xy"] if kind == "control_xy" else opt["sigma_control_z"]
-        )
+            kind = "control_xy" if kind_opt == "xy" or rng.uniform() < 0.5 else "control_z"
+        sigma = opt["sigma_control_xy"] if kind == "control_xy" else opt["sigma_control_z"]
         size = rng.uniform(opt["error_min"], opt["error_max"])
         vec = _components(rng, size, sigma, 2 if kind == "control_xy" else 1)
         ctrl_delta[p] = (kind, vec)
@@ -539,9 +529,7 @@ def simulate(outdir, *, seed, **options):
     if outdir.exists() and (
         not outdir.is_dir() or (any(outdir.iterdir()) and not opt["overwrite"])
     ):
-        raise FileExistsError(
-            f"{outdir} exists and is not an empty folder (use overwrite=True)"
-        )
+        raise FileExistsError(f"{outdir} exists and is not an empty folder (use overwrite=True)")
     streams = np.random.SeedSequence(seed).spawn(6)
     rng_geo, rng_img, rng_ctl, rng_err, rng_apx, rng_pts = (
         np.random.default_rng(s) for s in streams
@@ -573,9 +561,7 @@ def simulate(outdir, *, seed, **options):
     xy_count = sum(r == "full" for r in role.values())
     z_count = sum(r in ("full", "height") for r in role.values())
     if xy_count < 2 or z_count < 3:
-        raise ValueError(
-            f"block has no datum: {xy_count} XY and {z_count} Z control points"
-        )
+        raise ValueError(f"block has no datum: {xy_count} XY and {z_count} Z control points")
 
     # image observations in the output unit, with noise and planted errors
     sigma_img = opt["sigma_image"]
@@ -584,7 +570,7 @@ def simulate(outdir, *, seed, **options):
     if opt["noise_scale"] > 0:
         observed += rng_img.normal(0.0, sigma_img * opt["noise_scale"], observed.shape)
     planted, obs_delta, ctrl_delta = _plant_errors(
-        opt, rng_err, obs_pt, rays, role, pt_names, sigma_img
+        opt, rng_err, obs_pt, rays, role, pt_names, sigma_img, (obs_img, eo)
     )
     for i, delta in obs_delta.items():
         observed[i] += delta
@@ -661,16 +647,16 @@ def simulate(outdir, *, seed, **options):
         },
         "base_length": base,
         "strip_spacing": spacing,
-        "strip_directions": "alternating: odd strips +X (kappa 0 gon), even strips -X (kappa 200 gon)"
+        "strip_directions": (
+            "alternating: odd strips +X (kappa 0 gon), even strips -X (kappa 200 gon)"
+        )
         if opt["alternate_strips"]
         else "all +X (kappa 0 gon)",
     }
 
     # write everything into a temporary folder beside outdir, then move it
     outdir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(
-        tempfile.mkdtemp(prefix=f".{outdir.name}.", suffix=".tmp", dir=outdir.parent)
-    )
+    tmp = Path(tempfile.mkdtemp(prefix=f".{outdir.name}.", suffix=".tmp", dir=outdir.parent))
     umask = os.umask(0o22)
     os.umask(umask)
     tmp.chmod(0o777 & ~umask)  # mkdtemp makes it private; the project is not
@@ -722,9 +708,7 @@ def simulate(outdir, *, seed, **options):
             ["%s", "%.4f", "%.4f", "%.4f", "%s", "%s", "%d"],
         )
         point_role = [
-            {"full": "control_xyz", "height": "control_z"}.get(
-                role.get(p), role.get(p, "tie")
-            )
+            {"full": "control_xyz", "height": "control_z"}.get(role.get(p), role.get(p, "tie"))
             for p in range(len(xyz))
         ]
         _csv(
@@ -772,14 +756,10 @@ _FLAGS = [
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the simulator's arguments to ``parser`` (for ``krarup simulate``)."""
     parser.add_argument("outdir", help="project folder to write (must be empty or new)")
-    parser.add_argument(
-        "--seed", type=int, required=True, help="random seed (required)"
-    )
+    parser.add_argument("--seed", type=int, required=True, help="random seed (required)")
     for flag, kind, text in _FLAGS:
         parser.add_argument(flag, type=kind, default=None, help=text)
-    parser.add_argument(
-        "--image-unit", choices=["mm", "px"], default=None, help="image unit (mm)"
-    )
+    parser.add_argument("--image-unit", choices=["mm", "px"], default=None, help="image unit (mm)")
     parser.add_argument(
         "--no-noise", action="store_true", help="noise-free observations and control"
     )
@@ -819,21 +799,20 @@ def run_from_args(args: argparse.Namespace) -> int:
         return 2
     k = truth["counts"]
     print(
-        f"simulated {k['images']} images, {k['points']} points, {k['observations']} image observations, "
-        f"{k['control_full']} XYZ + {k['control_height']} Z control, {k['check_points']} check points"
+        f"simulated {k['images']} images, {k['points']} points, "
+        f"{k['observations']} image observations, {k['control_full']} XYZ + "
+        f"{k['control_height']} Z control, {k['check_points']} check points"
     )
     print(
-        f"planted {k['image_errors']} image + {k['two_ray_errors']} two-ray + {k['control_errors']} control "
-        f"errors; written to {args.outdir} (truth in truth.json)"
+        f"planted {k['image_errors']} image + {k['two_ray_errors']} two-ray + "
+        f"{k['control_errors']} control errors; written to {args.outdir} (truth in truth.json)"
     )
     return 0
 
 
 def main(argv=None) -> int:
     """``python -m krarup.simulate OUTDIR --seed N ...``"""
-    parser = argparse.ArgumentParser(
-        prog="krarup simulate", description=__doc__.splitlines()[0]
-    )
+    parser = argparse.ArgumentParser(prog="krarup simulate", description=__doc__.splitlines()[0])
     add_arguments(parser)
     return run_from_args(parser.parse_args(argv))
 

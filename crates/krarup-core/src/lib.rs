@@ -21,6 +21,14 @@ pub enum Error {
     /// A block that cannot be adjusted as it is (no datum, undetermined points).
     #[error("{0}")]
     Block(#[from] BlockError),
+    /// The same, found while reading a project file.
+    #[error("{}: {error}", file.display())]
+    Geometry {
+        /// The project file.
+        file: std::path::PathBuf,
+        /// What is wrong.
+        error: BlockError,
+    },
     /// Writing results failed.
     #[error("{0}")]
     Output(String),

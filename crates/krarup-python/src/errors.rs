@@ -49,7 +49,9 @@ pub fn to_py(err: krarup_core::Error) -> PyErr {
             py_err
         }
         krarup_core::Error::Block(krarup_core::BlockError::Options(m)) => OptionsError::new_err(m),
-        krarup_core::Error::Block(e) => GeometryError::new_err(e.to_string()),
+        e @ (krarup_core::Error::Block(_) | krarup_core::Error::Geometry { .. }) => {
+            GeometryError::new_err(e.to_string())
+        }
         krarup_core::Error::Output(m) => OutputError::new_err(m),
     }
 }

@@ -354,7 +354,7 @@ fn trace_dict<'py>(py: Python<'py>, t: &krarup_core::TraceEntry) -> PyResult<Bou
 fn read_project(py: Python<'_>, path: PathBuf) -> PyResult<PyProject> {
     let inner = py
         .detach(|| krarup_core::read_project(&path))
-        .map_err(|e| errors::to_py(Error::Input(e)))?;
+        .map_err(errors::to_py)?;
     Ok(PyProject { inner })
 }
 

@@ -67,14 +67,37 @@ fn toml_line(text: &str, span: Option<std::ops::Range<usize>>) -> Option<usize> 
     span.map(|s| text[..s.start.min(text.len())].matches('\n').count() + 1)
 }
 
+/// The line of `key`, a dotted path such as `camera[1].id` or `files.images`.
 fn key_line(text: &str, key: &str) -> Option<usize> {
-    text.lines()
-        .position(|l| {
-            let t = l.trim_start();
-            t.strip_prefix(key)
+    let (section, camera, name) = match key.split_once('.') {
+        Some((head, name)) => match head
+            .strip_prefix("camera[")
+            .and_then(|r| r.strip_suffix(']'))
+        {
+            Some(k) => ("[[camera]]".to_string(), k.parse::<usize>().ok(), name),
+            None => (format!("[{head}]"), None, name),
+        },
+        None => (String::new(), None, key),
+    };
+    let mut in_section = section.is_empty();
+    let mut cameras_seen = 0;
+    for (i, l) in text.lines().enumerate() {
+        let t = l.trim();
+        if t.starts_with('[') {
+            in_section = t == section && camera.is_none_or(|k| k == cameras_seen);
+            if t == "[[camera]]" {
+                cameras_seen += 1;
+            }
+            continue;
+        }
+        if in_section
+            && t.strip_prefix(name)
                 .is_some_and(|rest| rest.trim_start().starts_with('='))
-        })
-        .map(|i| i + 1)
+        {
+            return Some(i + 1);
+        }
+    }
+    None
 }
 
 struct Toml<'a> {
@@ -84,12 +107,7 @@ struct Toml<'a> {
 
 impl Toml<'_> {
     fn err(&self, key: &str, message: impl Into<String>) -> InputError {
-        InputError::new(
-            self.path,
-            key_line(self.text, key.rsplit('.').next().unwrap_or(key)),
-            Some(key),
-            message,
-        )
+        InputError::new(self.path, key_line(self.text, key), Some(key), message)
     }
 
     fn number(
@@ -155,7 +173,28 @@ impl Toml<'_> {
 }
 
 /// Read a project: `path` is project.toml or the folder holding it.
-pub fn read_project(path: &Path) -> Result<Project, InputError> {
+/// Bad files give [`crate::Error::Input`]; a block that cannot be adjusted (no datum, a point
+/// that neither rays nor control fix) gives [`crate::Error::Block`].
+pub fn read_project(path: &Path) -> Result<Project, crate::Error> {
+    let mut project = read_files(path)?;
+    let in_project = |error| crate::Error::Geometry {
+        file: project_file(path),
+        error,
+    };
+    project.block.check_geometry().map_err(in_project)?;
+    approximate_points(&mut project.block).map_err(in_project)?;
+    Ok(project)
+}
+
+fn project_file(path: &Path) -> PathBuf {
+    if path.is_dir() {
+        path.join("project.toml")
+    } else {
+        path.to_path_buf()
+    }
+}
+
+fn read_files(path: &Path) -> Result<Project, InputError> {
     let toml_path = if path.is_dir() {
         path.join("project.toml")
     } else {
@@ -366,6 +405,9 @@ pub fn read_project(path: &Path) -> Result<Project, InputError> {
                 .set(key, &text_value)
                 .map_err(|e| t.err(&format!("adjustment.{key}"), e))?;
         }
+        options
+            .validate()
+            .map_err(|e| InputError::new(&toml_path, None, Some("adjustment"), e))?;
     }
 
     // Images.
@@ -542,7 +584,7 @@ pub fn read_project(path: &Path) -> Result<Project, InputError> {
         }
     }
 
-    let mut block = Block {
+    let block = Block {
         cameras,
         images,
         points,
@@ -555,17 +597,17 @@ pub fn read_project(path: &Path) -> Result<Project, InputError> {
     let rays = block.rays();
     for c in &block.control {
         if rays[c.point.0 as usize] == 0 {
+            let what = if c.check {
+                "check point"
+            } else {
+                "control point"
+            };
             warnings.push(format!(
-                "control point '{}' is not measured in any image and is not used",
+                "{what} '{}' is not measured in any image and is not used",
                 block.points[c.point.0 as usize].name
             ));
         }
     }
-    approximate_points(&mut block)
-        .map_err(|e| InputError::new(&observations_path, None, None, e.to_string()))?;
-    block
-        .check_geometry()
-        .map_err(|e| InputError::new(&toml_path, None, None, e.to_string()))?;
     Ok(Project {
         name,
         path: toml_path,
@@ -598,10 +640,9 @@ fn approximate_points(block: &mut Block) -> Result<(), crate::problem::BlockErro
         match forward_intersection(block, &by_point[i]) {
             Some(x) => block.points[i].xyz = x,
             None if by_point[i].len() < 2 => {
-                return Err(crate::problem::BlockError::Undetermined {
-                    point: block.points[i].name.clone(),
-                    rays: by_point[i].len(),
-                });
+                return Err(crate::problem::BlockError::NoApproximation(
+                    block.points[i].name.clone(),
+                ));
             }
             None => {
                 return Err(crate::problem::BlockError::NoIntersection(

@@ -173,10 +173,11 @@ pub fn write_results(
         "options".into(),
         serde_json::to_value(&outcome.options).unwrap_or_default(),
     );
-    summary.insert(
-        "timings".into(),
-        serde_json::to_value(outcome.timings).unwrap_or_default(),
-    );
+    summary.insert("timings".into(), {
+        let mut t = serde_json::to_value(outcome.timings).unwrap_or_default();
+        t["sparse"] = json!(outcome.sparse);
+        t
+    });
     for (k, v) in &ctx.extra {
         summary.insert(k.clone(), v.clone());
     }

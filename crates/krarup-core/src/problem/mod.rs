@@ -111,6 +111,9 @@ pub enum BlockError {
     /// The options are not valid.
     #[error("invalid options: {0}")]
     Options(String),
+    /// A one-ray point without complete control coordinates and without points.csv entry.
+    #[error("point '{0}' is observed in one image only and has no complete approximate coordinates: give them in points.csv (or full control)")]
+    NoApproximation(String),
     /// Forward intersection found no position.
     #[error("point '{0}' has no approximate coordinates and its rays do not intersect")]
     NoIntersection(String),

@@ -140,6 +140,9 @@ pub struct Options {
     pub multiplier_three_rays: f64,
     /// Lower bound of the weight in the normal equations (reports use the literal p).
     pub normal_weight_floor: f64,
+    /// Upper bound of the weight in the normal equations: only Lp weights exceed one, and
+    /// without a bound a residual near zero gets a weight of 10^i that makes the system singular.
+    pub normal_weight_ceiling: f64,
     /// Groups with p below this bound do not count in sigma0.
     pub sigma0_min_weight: f64,
     /// Include p in the sigma0 sum.
@@ -178,6 +181,7 @@ impl Default for Options {
             multiplier_two_rays: 1.6,
             multiplier_three_rays: 1.3,
             normal_weight_floor: 1e-10,
+            normal_weight_ceiling: 1e4,
             sigma0_min_weight: 0.1,
             sigma0_weighted: true,
             flag_below: 0.1,
@@ -189,13 +193,22 @@ impl Default for Options {
     }
 }
 
-fn parse<T: FromStr>(name: &str, value: &str) -> Result<T, String> {
-    value.trim().parse().map_err(|_| {
-        format!(
-            "option '{name}': cannot read '{value}' as a {}",
-            std::any::type_name::<T>()
-        )
-    })
+fn parse_number(name: &str, value: &str) -> Result<f64, String> {
+    value
+        .trim()
+        .parse()
+        .map_err(|_| format!("option '{name}': '{value}' is not a number"))
+}
+
+fn parse_count(name: &str, value: &str) -> Result<usize, String> {
+    let v = parse_number(name, value)?;
+    if v >= 0.0 && v.fract() == 0.0 && v < 1e9 {
+        Ok(v as usize)
+    } else {
+        Err(format!(
+            "option '{name}': expected a whole number >= 0, got '{value}'"
+        ))
+    }
 }
 
 fn parse_bool(name: &str, value: &str) -> Result<bool, String> {
@@ -210,7 +223,7 @@ fn parse_bool(name: &str, value: &str) -> Result<bool, String> {
 
 impl Options {
     /// The names of all options, as accepted by [`Options::set`].
-    pub const NAMES: [&'static str; 26] = [
+    pub const NAMES: [&'static str; 27] = [
         "method",
         "ls_iterations",
         "ls_max_iterations",
@@ -230,6 +243,7 @@ impl Options {
         "multiplier_two_rays",
         "multiplier_three_rays",
         "normal_weight_floor",
+        "normal_weight_ceiling",
         "sigma0_min_weight",
         "sigma0_weighted",
         "flag_below",
@@ -239,36 +253,38 @@ impl Options {
         "max_damping_retries",
     ];
 
-    /// Set one option from its textual value (`--set name=value`, project.toml).
+    /// Set one option from its textual value (`--set name=value`, project.toml). Values are
+    /// checked together by [`Options::validate`] once all are set.
     pub fn set(&mut self, name: &str, value: &str) -> Result<(), String> {
         let v = value;
         match name {
             "method" => self.method = v.trim().parse()?,
-            "ls_iterations" => self.ls_iterations = parse(name, v)?,
-            "ls_max_iterations" => self.ls_max_iterations = parse(name, v)?,
-            "drastic_iterations" => self.drastic_iterations = parse(name, v)?,
-            "drastic_extra_decrease" => self.drastic_extra_decrease = parse(name, v)?,
-            "soft_max_iterations" => self.soft_max_iterations = parse(name, v)?,
-            "drastic_k" => self.drastic_k = parse(name, v)?,
-            "drastic_a" => self.drastic_a = parse(name, v)?,
-            "drastic_poly" => self.drastic_poly = parse(name, v)?,
-            "soft_k" => self.soft_k = parse(name, v)?,
-            "soft_a" => self.soft_a = parse(name, v)?,
-            "soft_poly" => self.soft_poly = parse(name, v)?,
-            "weight_one_below" => self.weight_one_below = parse(name, v)?,
-            "exp_coefficient" => self.exp_coefficient = parse(name, v)?,
-            "poly_coefficient" => self.poly_coefficient = parse(name, v)?,
+            "ls_iterations" => self.ls_iterations = parse_count(name, v)?,
+            "ls_max_iterations" => self.ls_max_iterations = parse_count(name, v)?,
+            "drastic_iterations" => self.drastic_iterations = parse_count(name, v)?,
+            "drastic_extra_decrease" => self.drastic_extra_decrease = parse_number(name, v)?,
+            "soft_max_iterations" => self.soft_max_iterations = parse_count(name, v)?,
+            "drastic_k" => self.drastic_k = parse_number(name, v)?,
+            "drastic_a" => self.drastic_a = parse_number(name, v)?,
+            "drastic_poly" => self.drastic_poly = parse_number(name, v)?,
+            "soft_k" => self.soft_k = parse_number(name, v)?,
+            "soft_a" => self.soft_a = parse_number(name, v)?,
+            "soft_poly" => self.soft_poly = parse_number(name, v)?,
+            "weight_one_below" => self.weight_one_below = parse_number(name, v)?,
+            "exp_coefficient" => self.exp_coefficient = parse_number(name, v)?,
+            "poly_coefficient" => self.poly_coefficient = parse_number(name, v)?,
             "continuous_tail" => self.continuous_tail = parse_bool(name, v)?,
-            "multiplier_two_rays" => self.multiplier_two_rays = parse(name, v)?,
-            "multiplier_three_rays" => self.multiplier_three_rays = parse(name, v)?,
-            "normal_weight_floor" => self.normal_weight_floor = parse(name, v)?,
-            "sigma0_min_weight" => self.sigma0_min_weight = parse(name, v)?,
+            "multiplier_two_rays" => self.multiplier_two_rays = parse_number(name, v)?,
+            "multiplier_three_rays" => self.multiplier_three_rays = parse_number(name, v)?,
+            "normal_weight_floor" => self.normal_weight_floor = parse_number(name, v)?,
+            "normal_weight_ceiling" => self.normal_weight_ceiling = parse_number(name, v)?,
+            "sigma0_min_weight" => self.sigma0_min_weight = parse_number(name, v)?,
             "sigma0_weighted" => self.sigma0_weighted = parse_bool(name, v)?,
-            "flag_below" => self.flag_below = parse(name, v)?,
-            "convergence_ratio" => self.convergence_ratio = parse(name, v)?,
-            "lp_norm" => self.lp_norm = parse(name, v)?,
+            "flag_below" => self.flag_below = parse_number(name, v)?,
+            "convergence_ratio" => self.convergence_ratio = parse_number(name, v)?,
+            "lp_norm" => self.lp_norm = parse_number(name, v)?,
             "linear_solver" => self.linear_solver = v.trim().parse()?,
-            "max_damping_retries" => self.max_damping_retries = parse(name, v)?,
+            "max_damping_retries" => self.max_damping_retries = parse_count(name, v)?,
             _ => {
                 return Err(format!(
                     "unknown option '{name}' (known: {})",
@@ -276,7 +292,7 @@ impl Options {
                 ))
             }
         }
-        self.validate()
+        Ok(())
     }
 
     /// Check that the values make sense together.
@@ -313,6 +329,12 @@ impl Options {
                 return Err(format!("option '{name}' must lie in [0, 1), got {value}"));
             }
         }
+        if !(self.normal_weight_ceiling.is_finite() && self.normal_weight_ceiling >= 1.0) {
+            return Err(format!(
+                "option 'normal_weight_ceiling' must be at least 1, got {}",
+                self.normal_weight_ceiling
+            ));
+        }
         if !(self.weight_one_below.is_finite() && self.weight_one_below >= 0.0) {
             return Err("option 'weight_one_below' must be >= 0".into());
         }
@@ -321,6 +343,9 @@ impl Options {
         }
         if self.method == Method::Danish && self.drastic_iterations == 0 {
             return Err("option 'drastic_iterations' must be at least 1".into());
+        }
+        if self.method != Method::LeastSquares && self.ls_iterations == 0 {
+            return Err(format!("option 'ls_iterations' must be at least 1 for the method {}: the first weights need a sigma0", self.method));
         }
         Ok(())
     }
@@ -378,7 +403,10 @@ mod tests {
             .unwrap_err()
             .contains("unknown method"));
         assert!(o.set("soft_a", "x").is_err());
-        assert!(o.set("flag_below", "2").is_err());
+        assert!(o.set("ls_iterations", "2.5").is_err());
+        o.set("ls_iterations", "3.0").unwrap();
+        o.set("flag_below", "2").unwrap();
+        assert!(o.validate().is_err());
         assert!(o
             .set("no_such", "1")
             .unwrap_err()

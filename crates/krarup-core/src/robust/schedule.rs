@@ -313,12 +313,15 @@ impl<M: Model> Runner<'_, M> {
         p: &[f64],
         observer: &mut dyn FnMut(&TraceEntry),
     ) -> Result<Iteration, ModelFailure> {
-        let floor = self.opts.normal_weight_floor;
+        let (floor, ceiling) = (
+            self.opts.normal_weight_floor,
+            self.opts.normal_weight_ceiling,
+        );
         let weights: Vec<f64> = self
             .groups
             .iter()
             .zip(p)
-            .map(|(g, &pg)| g.ap * pg.max(floor))
+            .map(|(g, &pg)| g.ap * pg.clamp(floor, ceiling))
             .collect();
         let step = self.model.step(&weights, p, &mut self.v)?;
         let (sigma0, redundancy) =
@@ -467,7 +470,14 @@ fn finish<M: Model>(runner: Runner<'_, M>, outcome: Result<bool, ModelFailure>) 
         Err(f) => (f.kind, Some(f.message.clone())),
     };
     let sigma_ref = runner.model.sigma_ref();
+    let failed = !status.ran() || !runner.sigma0.is_finite();
     let (u, p, gross, sigma0, redundancy) = match opts.method {
+        // A failed run has no final weights: it flags nothing and reports the state it reached.
+        _ if failed => {
+            let p = vec![1.0; n];
+            let (s, red) = g.sigma0(&runner.v, &p, opts, false, runner.free);
+            (vec![f64::NAN; n], p, vec![false; n], s, red)
+        }
         Method::LeastSquares => {
             let u: Vec<f64> = runner
                 .groups
