@@ -112,7 +112,7 @@ def test_settings_override_project_toml(standard_block, tmp_path):
     with open(folder / "project.toml", "a") as f:
         f.write('\n[adjustment]\nmethod = "least_squares"\nls_max_iterations = 7\n')
     project = krarup.read_project(folder)
-    assert project.options()["method"] == "least_squares"
+    assert project.options["method"] == "least_squares"
     assert krarup.adjust(project).method == "least_squares"
     result = krarup.adjust(project, method="danish")
     assert result.method == "danish" and result.options["ls_max_iterations"] == 7

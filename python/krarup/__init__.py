@@ -26,6 +26,7 @@ from krarup._krarup import (
     default_options,
 )
 from krarup._krarup import adjust as _adjust
+from krarup._krarup import read_bal as _read_bal
 from krarup._krarup import read_project as _read_project
 
 __all__ = [
@@ -40,13 +41,23 @@ __all__ = [
     "__version__",
     "adjust",
     "default_options",
+    "read_bal",
     "read_project",
 ]
 
 
 def read_project(path: str | Path) -> Project:
-    """Read a project: a folder holding project.toml, or the project.toml file itself."""
-    return _read_project(Path(path))
+    """Read the input at `path`, detected from the path: a folder holding project.toml or a
+    `.toml` file is a photogrammetric project; any other file (`.txt`, `.bz2`) a BAL problem."""
+    path = Path(path)
+    if path.is_file() and path.suffix != ".toml":
+        return read_bal(path)
+    return _read_project(path)
+
+
+def read_bal(path: str | Path) -> Project:
+    """Read a BAL problem ("Bundle Adjustment in the Large"), plain text or bzip2."""
+    return _read_bal(Path(path))
 
 
 def _option_text(value: Any) -> str:

@@ -62,7 +62,7 @@ def _summary(result: krarup.Result, out: Path | None, limit: int = 20) -> None:
         print(f"results: {out}")
 
 
-def _run_adjust(project_path, out, method, settings, threads, quiet) -> tuple[int, krarup.Result]:
+def _run_adjust(project_path, out, method, settings, threads, quiet, export=None):
     project = krarup.read_project(project_path)
     for w in project.warnings:
         print(f"warning: {w}", file=sys.stderr)
@@ -74,7 +74,14 @@ def _run_adjust(project_path, out, method, settings, threads, quiet) -> tuple[in
         progress=_progress_printer(quiet),
     )
     result.write(out)
+    if export is not None:
+        result.export(export)
     _summary(result, out)
+    if project.format != "project":
+        print(
+            f"image cost 0.5*sum(r^2): {result.cost:.6g}; over the kept observations: "
+            f"{result.cost_kept:.6g}"
+        )
     ran = result.status in ("converged", "not_converged")
     return (EXIT_OK if ran else EXIT_FAILED), result
 
@@ -113,7 +120,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("adjust", help="adjust a project and write the results folder")
-    p.add_argument("project", help="a folder holding project.toml, or the file itself")
+    p.add_argument(
+        "project", help="a folder holding project.toml, the file itself, or a BAL file (.txt, .bz2)"
+    )
     p.add_argument("--out", required=True, help="results folder")
     p.add_argument("--method", help="danish | least_squares | lp")
     p.add_argument(
@@ -125,6 +134,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--threads", type=int, help="worker threads (default: all cores)")
     p.add_argument("--quiet", action="store_true", help="no per-iteration lines")
+    p.add_argument("--export", help="also write the adjusted model in its own format (BAL)")
     p.set_defaults(func=cmd_adjust)
 
     p = sub.add_parser("simulate", help="write a synthetic aerial block with planted errors")

@@ -20,7 +20,7 @@ fn run(method: Method) -> Outcome {
 
 /// (kind, image, point) of every flagged group.
 fn flagged(o: &Outcome) -> HashSet<(String, String, String)> {
-    let b = &o.block;
+    let b = o.block().expect("a block");
     let n_obs = b.observations.len();
     (0..o.adjustment.gross.len())
         .filter(|&g| o.adjustment.gross[g])
@@ -92,5 +92,5 @@ fn runs_are_identical() {
     let b = run(Method::Danish);
     assert_eq!(a.adjustment.p, b.adjustment.p);
     assert_eq!(a.adjustment.sigma0.to_bits(), b.adjustment.sigma0.to_bits());
-    assert_eq!(a.block.points, b.block.points);
+    assert_eq!(a.block().map(|x| &x.points), b.block().map(|x| &x.points));
 }

@@ -5,31 +5,31 @@ use pyo3::exceptions::PyException;
 use pyo3::prelude::*;
 
 create_exception!(
-    _krarup,
+    krarup,
     KrarupError,
     PyException,
     "Base class of krarup's errors."
 );
 create_exception!(
-    _krarup,
+    krarup,
     InputError,
     KrarupError,
     "Bad input: the message names file, line and field."
 );
 create_exception!(
-    _krarup,
+    krarup,
     GeometryError,
     KrarupError,
     "A block that cannot be adjusted as it is (no datum, undetermined points)."
 );
 create_exception!(
-    _krarup,
+    krarup,
     OptionsError,
     KrarupError,
     "An unknown option or a value it cannot take."
 );
 create_exception!(
-    _krarup,
+    krarup,
     OutputError,
     KrarupError,
     "The results could not be written."

@@ -11,61 +11,118 @@ use pyo3::types::{PyDict, PyList};
 use krarup_core::io::ResultsContext;
 use krarup_core::{Error, Options};
 
-/// A project read from disk.
+/// What was read: a photogrammetric project or a BAL problem.
+enum Input {
+    Project(krarup_core::Project),
+    Bal(krarup_core::BalProblem, Options),
+}
+
+/// A project (or BAL problem) read from disk.
 #[pyclass(module = "krarup._krarup", name = "Project", frozen)]
 struct PyProject {
-    inner: krarup_core::Project,
+    inner: Input,
+}
+
+impl PyProject {
+    fn project(&self) -> Option<&krarup_core::Project> {
+        match &self.inner {
+            Input::Project(p) => Some(p),
+            Input::Bal(..) => None,
+        }
+    }
+    fn project_options(&self) -> &Options {
+        match &self.inner {
+            Input::Project(p) => &p.options,
+            Input::Bal(_, o) => o,
+        }
+    }
+    fn inputs(&self) -> Vec<PathBuf> {
+        match &self.inner {
+            Input::Project(p) => p.inputs.clone(),
+            Input::Bal(b, _) => vec![b.path.clone()],
+        }
+    }
 }
 
 #[pymethods]
 impl PyProject {
-    /// Free-text name of the project.
+    /// Free-text name of the project (BAL: the file name).
     #[getter]
     fn name(&self) -> String {
-        self.inner.name.clone()
+        match &self.inner {
+            Input::Project(p) => p.name.clone(),
+            Input::Bal(b, _) => b
+                .path
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default(),
+        }
     }
-    /// The project.toml that was read.
+    /// The file that was read (project.toml or the BAL file).
     #[getter]
     fn path(&self) -> String {
-        self.inner.path.display().to_string()
+        match &self.inner {
+            Input::Project(p) => p.path.display().to_string(),
+            Input::Bal(b, _) => b.path.display().to_string(),
+        }
+    }
+    /// `project` or `bal`.
+    #[getter]
+    fn format(&self) -> &'static str {
+        match &self.inner {
+            Input::Project(_) => "project",
+            Input::Bal(..) => "bal",
+        }
     }
     /// Image unit.
     #[getter]
     fn image_unit(&self) -> String {
-        self.inner.image_unit.clone()
+        self.project()
+            .map(|p| p.image_unit.clone())
+            .unwrap_or_else(|| "px".into())
     }
     /// Angle unit.
     #[getter]
     fn angle_unit(&self) -> &'static str {
-        self.inner.angle_unit.name()
+        self.project().map(|p| p.angle_unit.name()).unwrap_or("rad")
     }
     /// Warnings from reading.
     #[getter]
     fn warnings(&self) -> Vec<String> {
-        self.inner.warnings.clone()
+        self.project()
+            .map(|p| p.warnings.clone())
+            .unwrap_or_default()
     }
     /// Counts of images, points, image observations and control points.
     #[getter]
     fn counts<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let b = &self.inner.block;
         let d = PyDict::new(py);
-        d.set_item("images", b.images.len())?;
-        d.set_item("points", b.rays().iter().filter(|&&r| r > 0).count())?;
-        d.set_item("image_observations", b.observations.len())?;
-        d.set_item("control", b.control.iter().filter(|c| !c.check).count())?;
-        d.set_item("check", b.control.iter().filter(|c| c.check).count())?;
+        match &self.inner {
+            Input::Project(p) => {
+                let b = &p.block;
+                d.set_item("images", b.images.len())?;
+                d.set_item("points", b.rays().iter().filter(|&&r| r > 0).count())?;
+                d.set_item("image_observations", b.observations.len())?;
+                d.set_item("control", b.control.iter().filter(|c| !c.check).count())?;
+                d.set_item("check", b.control.iter().filter(|c| c.check).count())?;
+            }
+            Input::Bal(b, _) => {
+                d.set_item("images", b.cameras.len())?;
+                d.set_item("points", b.points.len())?;
+                d.set_item("image_observations", b.observations.len())?;
+                d.set_item("control", 0)?;
+                d.set_item("check", 0)?;
+            }
+        }
         Ok(d)
     }
     /// The options of project.toml `[adjustment]` over the defaults, as a dict.
+    #[getter]
     fn options<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
-        options_dict(py, &self.inner.options)
+        options_dict(py, self.project_options())
     }
     fn __repr__(&self) -> String {
-        format!(
-            "Project({:?}, {} images)",
-            self.inner.name,
-            self.inner.block.images.len()
-        )
+        format!("Project({:?}, {})", self.name(), self.format())
     }
 }
 
@@ -122,20 +179,12 @@ impl PyResult_ {
     /// Per observation group: kind, image, point (lists of str).
     #[getter]
     fn groups<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let b = &self.outcome.block;
-        let n_obs = b.observations.len();
         let (mut kind, mut image, mut point) = (Vec::new(), Vec::new(), Vec::new());
-        for o in &b.observations {
-            kind.push("image");
-            image.push(b.images[o.image.0 as usize].name.clone());
-            point.push(b.points[o.point.0 as usize].name.clone());
+        for (k, i, p) in self.outcome.group_labels() {
+            kind.push(k.name());
+            image.push(i);
+            point.push(p);
         }
-        for &(ci, z) in &self.outcome.control_groups {
-            kind.push(if z { "control_z" } else { "control_xy" });
-            image.push(String::new());
-            point.push(b.points[b.control[ci].point.0 as usize].name.clone());
-        }
-        debug_assert_eq!(kind.len(), n_obs + self.outcome.control_groups.len());
         let d = PyDict::new(py);
         d.set_item("kind", kind)?;
         d.set_item("image", image)?;
@@ -179,38 +228,17 @@ impl PyResult_ {
     /// The gross errors, largest u first: a list of dicts.
     #[getter]
     fn gross_errors<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
-        let groups = self.groups(py)?;
-        let kind: Vec<String> = groups
-            .get_item("kind")?
-            .map(|x| x.extract())
-            .transpose()?
-            .unwrap_or_default();
-        let image: Vec<String> = groups
-            .get_item("image")?
-            .map(|x| x.extract())
-            .transpose()?
-            .unwrap_or_default();
-        let point: Vec<String> = groups
-            .get_item("point")?
-            .map(|x| x.extract())
-            .transpose()?
-            .unwrap_or_default();
+        let labels = self.outcome.group_labels();
         let a = &self.outcome.adjustment;
         let mut idx: Vec<usize> = (0..a.p.len()).filter(|&g| a.gross[g]).collect();
         idx.sort_by(|&x, &y| a.u[y].total_cmp(&a.u[x]));
         let list = PyList::empty(py);
         for g in idx {
+            let (kind, image, point) = &labels[g];
             let d = PyDict::new(py);
-            d.set_item("kind", &kind[g])?;
-            d.set_item(
-                "image",
-                if image[g].is_empty() {
-                    None
-                } else {
-                    Some(&image[g])
-                },
-            )?;
-            d.set_item("point", &point[g])?;
+            d.set_item("kind", kind.name())?;
+            d.set_item("image", if image.is_empty() { None } else { Some(image) })?;
+            d.set_item("point", point)?;
             d.set_item("v", a.residuals[a.offsets[g]..a.offsets[g + 1]].to_vec())?;
             d.set_item("r", a.r[g])?;
             d.set_item("u", a.u[g])?;
@@ -222,74 +250,77 @@ impl PyResult_ {
     /// Names of the unresolved points.
     #[getter]
     fn unresolved(&self) -> Vec<String> {
-        let a = &self.outcome.adjustment;
-        let b = &self.outcome.block;
-        (0..b.points.len())
-            .filter(|&i| self.outcome.active[i] && !a.resolved[i])
-            .map(|i| b.points[i].name.clone())
+        self.outcome
+            .point_rows()
+            .into_iter()
+            .filter(|p| !p.3)
+            .map(|p| p.0)
             .collect()
     }
-    /// Adjusted orientations: dict with `image` (names) and `orientation` (n, 6): X0, Y0, Z0
-    /// and omega, phi, kappa in the project's angle unit.
+    /// Adjusted image parameters: dict with `image` (names), `columns` (parameter names) and
+    /// `orientation` (n, columns): X0, Y0, Z0 and omega, phi, kappa in the project's angle unit
+    /// for projects; the nine BAL camera parameters for BAL problems.
     #[getter]
     fn images<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let b = &self.outcome.block;
-        let k = self.angle_to_radians;
-        let flat: Vec<f64> = b
-            .images
-            .iter()
-            .flat_map(|im| {
-                let o = im.orientation;
-                [o[0], o[1], o[2], o[3] / k, o[4] / k, o[5] / k]
-            })
-            .collect();
+        let rows = self.outcome.image_rows(self.angle_to_radians);
+        let columns = self.outcome.image_columns();
+        let flat: Vec<f64> = rows.iter().flat_map(|r| r.1.iter().copied()).collect();
         let d = PyDict::new(py);
         d.set_item(
             "image",
-            b.images
-                .iter()
-                .map(|im| im.name.clone())
-                .collect::<Vec<_>>(),
+            rows.iter().map(|r| r.0.clone()).collect::<Vec<_>>(),
         )?;
+        d.set_item("columns", columns.to_vec())?;
         d.set_item(
             "orientation",
-            PyArray1::from_vec(py, flat).reshape([b.images.len(), 6])?,
+            PyArray1::from_vec(py, flat).reshape([rows.len(), columns.len()])?,
         )?;
         Ok(d)
     }
     /// Adjusted object points: dict with `point`, `xyz` (n, 3), `rays`, `resolved`.
     #[getter]
     fn points<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let b = &self.outcome.block;
-        let idx: Vec<usize> = (0..b.points.len())
-            .filter(|&i| self.outcome.active[i])
-            .collect();
-        let flat: Vec<f64> = idx.iter().flat_map(|&i| b.points[i].xyz).collect();
+        let rows = self.outcome.point_rows();
+        let flat: Vec<f64> = rows.iter().flat_map(|r| r.1).collect();
         let d = PyDict::new(py);
         d.set_item(
             "point",
-            idx.iter()
-                .map(|&i| b.points[i].name.clone())
-                .collect::<Vec<_>>(),
+            rows.iter().map(|r| r.0.clone()).collect::<Vec<_>>(),
         )?;
-        d.set_item("xyz", PyArray1::from_vec(py, flat).reshape([idx.len(), 3])?)?;
+        d.set_item(
+            "xyz",
+            PyArray1::from_vec(py, flat).reshape([rows.len(), 3])?,
+        )?;
         d.set_item(
             "rays",
-            PyArray1::from_vec(
-                py,
-                idx.iter().map(|&i| self.outcome.rays[i] as u64).collect(),
-            ),
+            PyArray1::from_vec(py, rows.iter().map(|r| r.2 as u64).collect()),
         )?;
         d.set_item(
             "resolved",
-            PyArray1::from_vec(
-                py,
-                idx.iter()
-                    .map(|&i| self.outcome.adjustment.resolved[i])
-                    .collect(),
-            ),
+            PyArray1::from_vec(py, rows.iter().map(|r| r.3).collect()),
         )?;
         Ok(d)
+    }
+    /// 0.5 times the sum of squared image residuals over all image observations (image units).
+    #[getter]
+    fn cost(&self) -> f64 {
+        self.outcome.image_cost(false)
+    }
+    /// The same over the image observations not flagged as gross errors.
+    #[getter]
+    fn cost_kept(&self) -> f64 {
+        self.outcome.image_cost(true)
+    }
+    /// Write the adjusted input back in its own format (BAL: a BAL text file).
+    fn export(&self, py: Python<'_>, path: PathBuf) -> PyResult<()> {
+        match &self.outcome.scene {
+            krarup_core::Scene::Bal(b) => py
+                .detach(|| krarup_core::io::write_bal(&path, b))
+                .map_err(|m| errors::to_py(Error::Output(m))),
+            krarup_core::Scene::Block(_) => Err(errors::OutputError::new_err(
+                "export writes BAL and COLMAP models; a project's adjusted values are in the results folder",
+            )),
+        }
     }
     /// Seconds per part of the solver and the number of solves.
     #[getter]
@@ -355,7 +386,20 @@ fn read_project(py: Python<'_>, path: PathBuf) -> PyResult<PyProject> {
     let inner = py
         .detach(|| krarup_core::read_project(&path))
         .map_err(errors::to_py)?;
-    Ok(PyProject { inner })
+    Ok(PyProject {
+        inner: Input::Project(inner),
+    })
+}
+
+/// Read a BAL problem (`.txt` or `.bz2`).
+#[pyfunction]
+fn read_bal(py: Python<'_>, path: PathBuf) -> PyResult<PyProject> {
+    let bal = py
+        .detach(|| krarup_core::read_bal(&path))
+        .map_err(|e| errors::to_py(Error::Input(e)))?;
+    Ok(PyProject {
+        inner: Input::Bal(bal, krarup_core::io::bal_options()),
+    })
 }
 
 /// The default options, as a dict.
@@ -375,15 +419,14 @@ fn adjust(
     threads: Option<usize>,
     progress: Option<Py<PyAny>>,
 ) -> PyResult<PyResult_> {
-    let mut options = project.inner.options.clone();
+    let mut options = project.project_options().clone();
     for (name, value) in settings.unwrap_or_default() {
         options
             .set(&name, &value)
             .map_err(errors::OptionsError::new_err)?;
     }
-    let threads = threads.unwrap_or(0);
-    let pool = rayon_pool(threads)?;
-    let block = project.inner.block.clone();
+    options.validate().map_err(errors::OptionsError::new_err)?;
+    let pool = rayon_pool(threads.unwrap_or(0))?;
     let mut callback_error: Option<PyErr> = None;
     let outcome = py.detach(|| {
         pool.install(|| {
@@ -398,7 +441,12 @@ fn adjust(
                     });
                 }
             };
-            krarup_core::adjust(block, &options, &mut observer)
+            match &project.inner {
+                Input::Project(p) => krarup_core::adjust(p.block.clone(), &options, &mut observer),
+                Input::Bal(b, _) => {
+                    krarup_core::adjust_bal(b.clone(), &options, 1.0, &mut observer)
+                }
+            }
         })
     });
     if let Some(e) = callback_error {
@@ -406,20 +454,19 @@ fn adjust(
     }
     let outcome = outcome.map_err(|e| errors::to_py(Error::Block(e)))?;
     let mut extra = serde_json::Map::new();
-    extra.insert("project".into(), serde_json::json!(project.inner.name));
-    extra.insert(
-        "image_unit".into(),
-        serde_json::json!(project.inner.image_unit),
-    );
-    extra.insert(
-        "angle_unit".into(),
-        serde_json::json!(project.inner.angle_unit.name()),
-    );
-    extra.insert("warnings".into(), serde_json::json!(project.inner.warnings));
+    extra.insert("project".into(), serde_json::json!(project.name()));
+    extra.insert("format".into(), serde_json::json!(project.format()));
+    extra.insert("image_unit".into(), serde_json::json!(project.image_unit()));
+    extra.insert("angle_unit".into(), serde_json::json!(project.angle_unit()));
+    extra.insert("warnings".into(), serde_json::json!(project.warnings()));
+    let angle_to_radians = project
+        .project()
+        .map(|p| p.angle_unit.to_radians())
+        .unwrap_or(1.0);
     Ok(PyResult_ {
         outcome,
-        angle_to_radians: project.inner.angle_unit.to_radians(),
-        inputs: project.inner.inputs.clone(),
+        angle_to_radians,
+        inputs: project.inputs(),
         extra,
     })
 }
@@ -438,6 +485,7 @@ fn _krarup(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyProject>()?;
     m.add_class::<PyResult_>()?;
     m.add_function(wrap_pyfunction!(read_project, m)?)?;
+    m.add_function(wrap_pyfunction!(read_bal, m)?)?;
     m.add_function(wrap_pyfunction!(adjust, m)?)?;
     m.add_function(wrap_pyfunction!(default_options, m)?)?;
     m.add("OPTION_NAMES", Options::NAMES.to_vec())?;

@@ -41,41 +41,19 @@ struct GroupRow {
 
 fn group_rows(outcome: &Outcome) -> Vec<GroupRow> {
     let a: &Adjustment = &outcome.adjustment;
-    let b = &outcome.block;
-    let n_obs = b.observations.len();
-    let sources = &outcome.control_groups;
-    (0..a.p.len())
-        .map(|g| {
-            let (kind, image, point) = if g < n_obs {
-                let o = &b.observations[g];
-                (
-                    GroupKind::Image,
-                    b.images[o.image.0 as usize].name.clone(),
-                    b.points[o.point.0 as usize].name.clone(),
-                )
-            } else {
-                let (ci, z) = sources[g - n_obs];
-                let kind = if z {
-                    GroupKind::ControlZ
-                } else {
-                    GroupKind::ControlXy
-                };
-                (
-                    kind,
-                    String::new(),
-                    b.points[b.control[ci].point.0 as usize].name.clone(),
-                )
-            };
-            GroupRow {
-                kind,
-                image,
-                point,
-                v: a.residuals[a.offsets[g]..a.offsets[g + 1]].to_vec(),
-                r: a.r[g],
-                u: a.u[g],
-                p: a.p[g],
-                gross: a.gross[g],
-            }
+    outcome
+        .group_labels()
+        .into_iter()
+        .enumerate()
+        .map(|(g, (kind, image, point))| GroupRow {
+            kind,
+            image,
+            point,
+            v: a.residuals[a.offsets[g]..a.offsets[g + 1]].to_vec(),
+            r: a.r[g],
+            u: a.u[g],
+            p: a.p[g],
+            gross: a.gross[g],
         })
         .collect()
 }
@@ -116,17 +94,17 @@ pub fn write_results(
     ctx: &ResultsContext<'_>,
 ) -> Result<Vec<PathBuf>, String> {
     let a = &outcome.adjustment;
-    let b = &outcome.block;
     let rows = group_rows(outcome);
     let all: Vec<&GroupRow> = rows.iter().collect();
     let mut gross: Vec<&GroupRow> = rows.iter().filter(|r| r.gross).collect();
     gross.sort_by(|x, y| y.u.total_cmp(&x.u));
-    let unresolved = outcome
-        .active
+    let point_rows = outcome.point_rows();
+    let unresolved: Vec<&str> = point_rows
         .iter()
-        .zip(&a.resolved)
-        .filter(|(&act, &res)| act && !res)
-        .count();
+        .filter(|p| !p.3)
+        .map(|p| p.0.as_str())
+        .collect();
+    let image_rows = outcome.image_rows(ctx.angle_to_radians);
 
     let trace: Vec<_> = a
         .trace
@@ -137,38 +115,34 @@ pub fn write_results(
         .iter()
         .map(|r| json!({"kind": r.kind.name(), "image": if r.image.is_empty() { serde_json::Value::Null } else { json!(r.image) }, "point": r.point, "v": r.v, "r": r.r, "u": r.u, "p": r.p}))
         .collect();
+    let finite = |x: f64| {
+        if x.is_finite() {
+            json!(x)
+        } else {
+            serde_json::Value::Null
+        }
+    };
     let mut summary = serde_json::Map::new();
     summary.insert("status".into(), json!(a.status.name()));
     if let Some(m) = &a.message {
         summary.insert("message".into(), json!(m));
     }
     summary.insert("method".into(), json!(a.method.name()));
-    summary.insert(
-        "sigma0".into(),
-        if a.sigma0.is_finite() {
-            json!(a.sigma0)
-        } else {
-            serde_json::Value::Null
-        },
-    );
-    summary.insert("sigma_ref".into(), json!(b.sigma_ref));
+    summary.insert("sigma0".into(), finite(a.sigma0));
+    summary.insert("sigma_ref".into(), json!(outcome.sigma_ref));
     summary.insert("redundancy".into(), json!(a.redundancy));
     summary.insert("iterations".into(), json!(trace));
     summary.insert("gross_errors".into(), json!(gross.len()));
-    summary.insert("unresolved".into(), json!(unresolved));
+    summary.insert("unresolved".into(), json!(unresolved.len()));
     summary.insert("gross_error_list".into(), json!(gross_list));
-    summary.insert(
-        "unresolved_points".into(),
-        json!(b
-            .points
-            .iter()
-            .zip(outcome.active.iter().zip(&a.resolved))
-            .filter(|(_, (&act, &res))| act && !res)
-            .map(|(p, _)| p.name.clone())
-            .collect::<Vec<_>>()),
-    );
+    summary.insert("unresolved_points".into(), json!(unresolved));
+    summary.insert("image_cost".into(), finite(outcome.image_cost(false)));
+    summary.insert("image_cost_kept".into(), finite(outcome.image_cost(true)));
     summary.insert("length_scale".into(), json!(outcome.length_scale));
-    summary.insert("counts".into(), json!({"images": b.images.len(), "points": outcome.active.iter().filter(|&&x| x).count(), "image_observations": b.observations.len(), "groups": a.p.len()}));
+    summary.insert(
+        "counts".into(),
+        json!({"images": image_rows.len(), "points": point_rows.len(), "image_observations": rows.iter().filter(|r| r.kind == GroupKind::Image).count(), "groups": a.p.len()}),
+    );
     summary.insert(
         "options".into(),
         serde_json::to_value(&outcome.options).unwrap_or_default(),
@@ -185,54 +159,53 @@ pub fn write_results(
         .map_err(|e| e.to_string())?
         + "\n";
 
-    let mut images = String::from("image,camera,X0,Y0,Z0,omega,phi,kappa,fixed\n");
-    for im in &b.images {
-        let o = &im.orientation;
-        let k = ctx.angle_to_radians;
-        let _ = writeln!(
-            images,
-            "{},{},{},{},{},{},{},{},{}",
-            csv_field(&im.name),
-            csv_field(&b.cameras[im.camera.0 as usize].name),
-            num(o[0]),
-            num(o[1]),
-            num(o[2]),
-            num(o[3] / k),
-            num(o[4] / k),
-            num(o[5] / k),
-            u8::from(im.fixed)
-        );
+    let block = outcome.block();
+    let mut images = String::from("image");
+    if block.is_some() {
+        images.push_str(",camera");
+    }
+    for c in outcome.image_columns() {
+        images.push(',');
+        images.push_str(c);
+    }
+    images.push_str(if block.is_some() { ",fixed\n" } else { "\n" });
+    for (k, (name, values)) in image_rows.iter().enumerate() {
+        images.push_str(&csv_field(name));
+        if let Some(b) = block {
+            images.push(',');
+            images.push_str(&csv_field(&b.cameras[b.images[k].camera.0 as usize].name));
+        }
+        for v in values {
+            images.push(',');
+            images.push_str(&num(*v));
+        }
+        if let Some(b) = block {
+            let _ = write!(images, ",{}", u8::from(b.images[k].fixed));
+        }
+        images.push('\n');
     }
     let mut points = String::from("point,X,Y,Z,rays,resolved\n");
-    for (i, p) in b.points.iter().enumerate() {
-        if !outcome.active[i] {
-            continue;
-        }
+    for (name, p, rays, resolved) in &point_rows {
         let _ = writeln!(
             points,
             "{},{},{},{},{},{}",
-            csv_field(&p.name),
-            num(p.xyz[0]),
-            num(p.xyz[1]),
-            num(p.xyz[2]),
-            outcome.rays[i],
-            u8::from(a.resolved[i])
+            csv_field(name),
+            num(p[0]),
+            num(p[1]),
+            num(p[2]),
+            rays,
+            u8::from(*resolved)
         );
     }
     let mut checks = String::from("point,dX,dY,dZ\n");
-    for c in b.control.iter().filter(|c| c.check) {
-        let i = c.point.0 as usize;
-        if !outcome.active[i] {
-            continue;
-        }
-        let p = &b.points[i].xyz;
+    for (name, d) in outcome.check_points() {
         let _ = writeln!(
             checks,
             "{},{},{},{}",
-            csv_field(&b.points[i].name),
-            num(p[0] - c.xyz[0]),
-            num(p[1] - c.xyz[1]),
-            num(p[2] - c.xyz[2])
+            csv_field(&name),
+            num(d[0]),
+            num(d[1]),
+            num(d[2])
         );
     }
 
@@ -283,15 +256,18 @@ pub(crate) fn write_all(
         }
         temps.push(tmp);
     }
-    for ((name, _), tmp) in files.iter().zip(&temps) {
+    for (k, ((name, _), tmp)) in files.iter().zip(&temps).enumerate() {
         let target = dir.join(name);
-        std::fs::rename(tmp, &target).map_err(|e| {
-            format!(
+        if let Err(e) = std::fs::rename(tmp, &target) {
+            for t in &temps[k..] {
+                let _ = std::fs::remove_file(t);
+            }
+            return Err(format!(
                 "cannot rename {} to {}: {e}",
                 tmp.display(),
                 target.display()
-            )
-        })?;
+            ));
+        }
         written.push(target);
     }
     Ok(written)

@@ -129,35 +129,6 @@ impl Block {
         rays
     }
 
-    /// Flying height as given, or estimated as SPEC.md section 6 says: the median over images of
-    /// the distance from the projection centre to the median of the points that image observes.
-    pub fn length_scale(&self) -> f64 {
-        if let Some(h) = self.flying_height {
-            return h;
-        }
-        let mut per_image: Vec<Vec<[f64; 3]>> = vec![Vec::new(); self.images.len()];
-        for o in &self.observations {
-            per_image[o.image.0 as usize].push(self.points[o.point.0 as usize].xyz);
-        }
-        let mut distances: Vec<f64> = per_image
-            .iter()
-            .enumerate()
-            .filter(|(_, pts)| !pts.is_empty())
-            .map(|(i, pts)| {
-                let m: Vec<f64> = (0..3)
-                    .map(|k| median(pts.iter().map(|p| p[k]).collect()))
-                    .collect();
-                let c = &self.images[i].orientation;
-                ((m[0] - c[0]).powi(2) + (m[1] - c[1]).powi(2) + (m[2] - c[2]).powi(2)).sqrt()
-            })
-            .collect();
-        if distances.is_empty() {
-            return 1.0;
-        }
-        distances.sort_by(f64::total_cmp);
-        median(distances)
-    }
-
     /// Check that every point is determined and that the block has a datum.
     pub fn check_geometry(&self) -> Result<(), BlockError> {
         let rays = self.rays();
@@ -198,18 +169,5 @@ impl Block {
             )));
         }
         Ok(())
-    }
-}
-
-fn median(mut values: Vec<f64>) -> f64 {
-    values.sort_by(f64::total_cmp);
-    let n = values.len();
-    if n == 0 {
-        return f64::NAN;
-    }
-    if n % 2 == 1 {
-        values[n / 2]
-    } else {
-        0.5 * (values[n / 2 - 1] + values[n / 2])
     }
 }

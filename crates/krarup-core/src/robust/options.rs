@@ -151,6 +151,9 @@ pub struct Options {
     pub flag_below: f64,
     /// Convergence: largest point correction below this fraction of the flying height.
     pub convergence_ratio: f64,
+    /// Also converged when a step lowers the weighted sum of squares by less than this fraction
+    /// (0: off, the SPEC.md rule alone; BAL input starts from 1e-6, as Ceres does).
+    pub function_tolerance: f64,
     /// Norm b of the Lp method.
     pub lp_norm: f64,
     /// Linear solver of the reduced system.
@@ -186,6 +189,7 @@ impl Default for Options {
             sigma0_weighted: true,
             flag_below: 0.1,
             convergence_ratio: 1e-5,
+            function_tolerance: 0.0,
             lp_norm: 1.0,
             linear_solver: LinearSolver::Auto,
             max_damping_retries: 10,
@@ -223,7 +227,7 @@ fn parse_bool(name: &str, value: &str) -> Result<bool, String> {
 
 impl Options {
     /// The names of all options, as accepted by [`Options::set`].
-    pub const NAMES: [&'static str; 27] = [
+    pub const NAMES: [&'static str; 28] = [
         "method",
         "ls_iterations",
         "ls_max_iterations",
@@ -248,6 +252,7 @@ impl Options {
         "sigma0_weighted",
         "flag_below",
         "convergence_ratio",
+        "function_tolerance",
         "lp_norm",
         "linear_solver",
         "max_damping_retries",
@@ -283,6 +288,7 @@ impl Options {
             "flag_below" => self.flag_below = parse_number(name, v)?,
             "convergence_ratio" => self.convergence_ratio = parse_number(name, v)?,
             "lp_norm" => self.lp_norm = parse_number(name, v)?,
+            "function_tolerance" => self.function_tolerance = parse_number(name, v)?,
             "linear_solver" => self.linear_solver = v.trim().parse()?,
             "max_damping_retries" => self.max_damping_retries = parse_count(name, v)?,
             _ => {
@@ -319,6 +325,7 @@ impl Options {
             }
         }
         let unit = [
+            ("function_tolerance", self.function_tolerance),
             ("drastic_extra_decrease", self.drastic_extra_decrease),
             ("normal_weight_floor", self.normal_weight_floor),
             ("sigma0_min_weight", self.sigma0_min_weight),

@@ -52,6 +52,8 @@ pub struct StepReport {
     pub max_correction: f64,
     /// Whether Levenberg-Marquardt damping was needed to reduce the weighted sum of squares.
     pub damped: bool,
+    /// Decrease of the weighted sum of squares relative to its value before the step.
+    pub relative_decrease: f64,
 }
 
 /// Why a model could not take a step.
@@ -354,7 +356,9 @@ impl<M: Model> Runner<'_, M> {
         };
         observer(&entry);
         self.trace.push(entry);
-        Ok(if step.max_correction < self.tolerance {
+        let stalled = self.opts.function_tolerance > 0.0
+            && step.relative_decrease < self.opts.function_tolerance;
+        Ok(if step.max_correction < self.tolerance || stalled {
             Iteration::Converged
         } else {
             Iteration::Continue
@@ -591,6 +595,7 @@ mod tests {
             Ok(StepReport {
                 max_correction: dx.abs(),
                 damped: false,
+                relative_decrease: 1.0,
             })
         }
         fn resolved(&self, _p: &[f64]) -> Vec<bool> {

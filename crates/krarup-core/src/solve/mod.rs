@@ -2,62 +2,114 @@
 
 mod bundle;
 mod reduced;
+mod schur;
 mod small;
 
-pub use bundle::{BundleModel, Timings};
+pub use bundle::{bundle_model, write_back, BundleModel, FrameProjector};
 pub use reduced::{BlockPattern, ReducedSolver};
+pub use schur::{
+    Observation, PointControl, Projector, SchurModel, SchurProblem, StepRule, Timings,
+};
 
+mod outcome;
+
+pub use outcome::{Outcome, Scene};
+
+use crate::geometry::{bal_centre, bal_project, bal_project_with_jacobians};
+use crate::io::BalProblem;
 use crate::problem::{Block, BlockError};
-use crate::robust::{run_schedule, Adjustment, Options, TraceEntry};
-
-/// The result of adjusting a block: the schedule's outcome and the adjusted block.
-#[derive(Debug, Clone)]
-pub struct Outcome {
-    /// Status, trace, residuals, weights and gross errors.
-    pub adjustment: Adjustment,
-    /// The block with adjusted orientations and points.
-    pub block: Block,
-    /// Image observations per point.
-    pub rays: Vec<usize>,
-    /// Whether each point took part (observed in at least one image).
-    pub active: Vec<bool>,
-    /// For each control group after the image groups: (control index, is height).
-    pub control_groups: Vec<(usize, bool)>,
-    /// The length the convergence rule used (flying height or its estimate).
-    pub length_scale: f64,
-    /// Whether the sparse Cholesky solved the reduced system.
-    pub sparse: bool,
-    /// Time per part of the solver.
-    pub timings: Timings,
-    /// The options of the run.
-    pub options: Options,
-}
+use crate::robust::{run_schedule, Options, TraceEntry};
 
 /// Adjust `block` with `options`, calling `observer` after each iteration.
 pub fn adjust(
-    block: Block,
+    mut block: Block,
     options: &Options,
     observer: &mut dyn FnMut(&TraceEntry),
 ) -> Result<Outcome, BlockError> {
     options.validate().map_err(BlockError::Options)?;
     block.check_geometry()?;
-    let mut model = BundleModel::new(block, options).map_err(BlockError::Options)?;
+    let (mut model, control_groups) = bundle_model(&block, options).map_err(BlockError::Options)?;
     let adjustment = run_schedule(&mut model, options, observer);
-    let rays = model.rays().to_vec();
-    let active = rays.iter().map(|&r| r > 0).collect();
-    let control_groups = model.control_group_sources();
-    let timings = model.timings();
-    let sparse = model.is_sparse();
-    let length_scale = crate::robust::Model::length_scale(&model);
-    Ok(Outcome {
+    write_back(&mut block, model.problem());
+    Ok(Outcome::new(
         adjustment,
-        block: model.into_block(),
-        rays,
-        active,
+        &model,
+        Scene::Block(block),
         control_groups,
-        length_scale,
-        sparse,
-        timings,
-        options: options.clone(),
-    })
+        options,
+    ))
+}
+
+/// The BAL camera model on the generic Schur model: all nine parameters of each camera free.
+pub struct BalProjector;
+
+impl Projector<9> for BalProjector {
+    fn project(&self, _image: usize, params: &[f64; 9], point: &[f64; 3]) -> [f64; 2] {
+        bal_project(params, point)
+    }
+    fn project_with_jacobians(
+        &self,
+        _image: usize,
+        params: &[f64; 9],
+        point: &[f64; 3],
+    ) -> ([f64; 2], [[f64; 9]; 2], [[f64; 3]; 2]) {
+        bal_project_with_jacobians(params, point)
+    }
+    fn centre(&self, params: &[f64; 9]) -> [f64; 3] {
+        bal_centre(params)
+    }
+}
+
+/// Adjust a BAL problem (no control, no datum: Levenberg-Marquardt throughout), with image
+/// sigma `sigma` (pixels).
+pub fn adjust_bal(
+    mut bal: BalProblem,
+    options: &Options,
+    sigma: f64,
+    observer: &mut dyn FnMut(&TraceEntry),
+) -> Result<Outcome, BlockError> {
+    options.validate().map_err(BlockError::Options)?;
+    let mut rays = vec![0usize; bal.points.len()];
+    for o in &bal.observations {
+        rays[o.1 as usize] += 1;
+    }
+    if let Some(i) = rays.iter().position(|&r| r == 1) {
+        return Err(BlockError::Undetermined {
+            point: i.to_string(),
+            rays: 1,
+        });
+    }
+    let problem = SchurProblem {
+        params: bal.cameras.clone(),
+        fixed: vec![false; bal.cameras.len()],
+        points: bal.points.clone(),
+        observations: bal
+            .observations
+            .iter()
+            .map(|&(c, p, xy)| Observation {
+                image: c,
+                point: p,
+                xy,
+                ap: 1.0,
+            })
+            .collect(),
+        control: Vec::new(),
+        sigma_ref: sigma,
+        length_scale: None,
+        gauge_freedom: 7,
+        image_names: (0..bal.cameras.len()).map(|i| i.to_string()).collect(),
+        point_names: (0..bal.points.len()).map(|i| i.to_string()).collect(),
+    };
+    let mut model = SchurModel::new(problem, BalProjector, options, StepRule::LevenbergMarquardt)
+        .map_err(BlockError::Options)?;
+    let adjustment = run_schedule(&mut model, options, observer);
+    bal.cameras = model.problem().params.clone();
+    bal.points = model.problem().points.clone();
+    Ok(Outcome::new(
+        adjustment,
+        &model,
+        Scene::Bal(bal),
+        Vec::new(),
+        options,
+    ))
 }

@@ -6,12 +6,11 @@ use faer::sparse::linalg::solvers::{Llt as SparseLlt, SymbolicLlt};
 use faer::sparse::{SparseColMatRef, SymbolicSparseColMat};
 use faer::{Mat, Side};
 
-/// Unknowns per image block.
-pub const B: usize = 6;
-
 /// The block pattern of the upper triangle: for block column j, the block rows i <= j.
 #[derive(Debug, Clone)]
 pub struct BlockPattern {
+    /// Unknowns per block (rows and columns of each square block).
+    pub b: usize,
     /// Number of block columns.
     pub n: usize,
     /// Start of each block column in `rows` (length n + 1).
@@ -39,8 +38,8 @@ enum Factor {
     Sparse {
         symbolic: SymbolicSparseColMat<usize>,
         llt_symbolic: SymbolicLlt<usize>,
-        /// For each scalar nonzero: (block, element in the 6x6 block, row-major).
-        source: Vec<(u32, u8)>,
+        /// For each scalar nonzero: its index in the flat block storage.
+        source: Vec<usize>,
         values: Vec<f64>,
     },
 }
@@ -60,19 +59,20 @@ impl ReducedSolver {
                 factor: Factor::Dense,
             });
         }
-        let n = pattern.n * B;
+        let b = pattern.b;
+        let n = pattern.n * b;
         let mut col_ptr = Vec::with_capacity(n + 1);
         let mut row_idx = Vec::new();
         let mut source = Vec::new();
         col_ptr.push(0usize);
         for bj in 0..pattern.n {
-            for c in 0..B {
+            for c in 0..b {
                 for k in pattern.col_ptr[bj]..pattern.col_ptr[bj + 1] {
                     let bi = pattern.rows[k];
-                    let last = if bi == bj { c + 1 } else { B };
+                    let last = if bi == bj { c + 1 } else { b };
                     for r in 0..last {
-                        row_idx.push(bi * B + r);
-                        source.push((k as u32, (r * B + c) as u8));
+                        row_idx.push(bi * b + r);
+                        source.push(k * b * b + r * b + c);
                     }
                 }
                 col_ptr.push(row_idx.len());
@@ -104,12 +104,9 @@ impl ReducedSolver {
     }
 
     /// Solve S x = rhs for the blocks of S (row-major 6x6, upper triangle by block columns).
-    pub fn solve(
-        &mut self,
-        blocks: &[[f64; B * B]],
-        rhs: &[f64],
-    ) -> Result<Vec<f64>, NotPositiveDefinite> {
-        let n = self.pattern.n * B;
+    pub fn solve(&mut self, blocks: &[f64], rhs: &[f64]) -> Result<Vec<f64>, NotPositiveDefinite> {
+        let b = self.pattern.b;
+        let n = self.pattern.n * b;
         let mut x = Mat::<f64>::zeros(n, 1);
         for (i, &v) in rhs.iter().enumerate() {
             x[(i, 0)] = v;
@@ -120,11 +117,11 @@ impl ReducedSolver {
                 for bj in 0..self.pattern.n {
                     for k in self.pattern.col_ptr[bj]..self.pattern.col_ptr[bj + 1] {
                         let bi = self.pattern.rows[k];
-                        for r in 0..B {
-                            for c in 0..B {
-                                let v = blocks[k][r * B + c];
-                                m[(bi * B + r, bj * B + c)] = v;
-                                m[(bj * B + c, bi * B + r)] = v;
+                        for r in 0..b {
+                            for c in 0..b {
+                                let v = blocks[k * b * b + r * b + c];
+                                m[(bi * b + r, bj * b + c)] = v;
+                                m[(bj * b + c, bi * b + r)] = v;
                             }
                         }
                     }
@@ -142,8 +139,8 @@ impl ReducedSolver {
                 source,
                 values,
             } => {
-                for (v, &(k, e)) in values.iter_mut().zip(source.iter()) {
-                    *v = blocks[k as usize][e as usize];
+                for (v, &k) in values.iter_mut().zip(source.iter()) {
+                    *v = blocks[k];
                 }
                 let mat = SparseColMatRef::new(symbolic.as_ref(), values);
                 let llt = SparseLlt::try_new_with_symbolic(llt_symbolic.clone(), mat, Side::Upper)
@@ -166,9 +163,10 @@ impl ReducedSolver {
 mod tests {
     use super::*;
 
-    fn example() -> (BlockPattern, Vec<[f64; 36]>, Vec<f64>) {
+    fn example() -> (BlockPattern, Vec<f64>, Vec<f64>) {
         // Three blocks: (0,0), (0,1), (1,1), (2,2); diagonally dominant.
         let pattern = BlockPattern {
+            b: 6,
             n: 3,
             col_ptr: vec![0, 1, 3, 4],
             rows: vec![0, 0, 1, 2],
@@ -191,7 +189,7 @@ mod tests {
             }
         }
         let rhs: Vec<f64> = (0..18).map(|i| i as f64 - 4.0).collect();
-        (pattern, blocks, rhs)
+        (pattern, blocks.concat(), rhs)
     }
 
     #[test]
@@ -213,7 +211,7 @@ mod tests {
     #[test]
     fn indefinite_is_reported() {
         let (pattern, mut blocks, rhs) = example();
-        blocks[3][0] = -50.0;
+        blocks[3 * 36] = -50.0;
         assert!(ReducedSolver::new(pattern.clone(), false)
             .unwrap()
             .solve(&blocks, &rhs)

@@ -1,0 +1,200 @@
+//! The outcome of an adjustment, whatever the input was: the schedule's result, the adjusted
+//! scene, and the tables the results folder and the bindings read.
+
+use super::schur::{Projector, SchurModel, Timings};
+use crate::io::BalProblem;
+use crate::problem::Block;
+use crate::robust::{Adjustment, GroupKind, Model, Options};
+
+/// The adjusted input.
+#[derive(Debug, Clone)]
+pub enum Scene {
+    /// A photogrammetric block (project format).
+    Block(Block),
+    /// A BAL problem.
+    Bal(BalProblem),
+}
+
+/// The result of an adjustment: the schedule's outcome and the adjusted scene.
+#[derive(Debug, Clone)]
+pub struct Outcome {
+    /// Status, trace, residuals, weights and gross errors.
+    pub adjustment: Adjustment,
+    /// The adjusted block or problem.
+    pub scene: Scene,
+    /// Image observations per point.
+    pub rays: Vec<usize>,
+    /// Whether each point took part (observed in at least one image).
+    pub active: Vec<bool>,
+    /// For each control group after the image groups: (control index, is height).
+    pub control_groups: Vec<(usize, bool)>,
+    /// The length the convergence rule used (flying height or its estimate).
+    pub length_scale: f64,
+    /// The a priori sigma of unit weight.
+    pub sigma_ref: f64,
+    /// Whether the sparse Cholesky solved the reduced system.
+    pub sparse: bool,
+    /// Time per part of the solver.
+    pub timings: Timings,
+    /// The options of the run.
+    pub options: Options,
+}
+
+/// One row of the image table: the name and the values.
+pub type ImageRow = (String, Vec<f64>);
+
+impl Outcome {
+    pub(crate) fn new<const B: usize, P: Projector<B>>(
+        adjustment: Adjustment,
+        model: &SchurModel<B, P>,
+        scene: Scene,
+        control_groups: Vec<(usize, bool)>,
+        options: &Options,
+    ) -> Outcome {
+        let rays = model.rays().to_vec();
+        let active = rays.iter().map(|&r| r > 0).collect();
+        Outcome {
+            adjustment,
+            scene,
+            rays,
+            active,
+            control_groups,
+            length_scale: model.length_scale(),
+            sigma_ref: model.sigma_ref(),
+            sparse: model.is_sparse(),
+            timings: model.timings(),
+            options: options.clone(),
+        }
+    }
+
+    /// The block, for project input.
+    pub fn block(&self) -> Option<&Block> {
+        match &self.scene {
+            Scene::Block(b) => Some(b),
+            Scene::Bal(_) => None,
+        }
+    }
+
+    fn image_count(&self) -> usize {
+        match &self.scene {
+            Scene::Block(b) => b.observations.len(),
+            Scene::Bal(p) => p.observations.len(),
+        }
+    }
+
+    /// Kind, image and point of every observation group, in group order.
+    pub fn group_labels(&self) -> Vec<(GroupKind, String, String)> {
+        let mut labels = Vec::with_capacity(self.adjustment.p.len());
+        match &self.scene {
+            Scene::Block(b) => {
+                for o in &b.observations {
+                    labels.push((
+                        GroupKind::Image,
+                        b.images[o.image.0 as usize].name.clone(),
+                        b.points[o.point.0 as usize].name.clone(),
+                    ));
+                }
+                for &(ci, z) in &self.control_groups {
+                    let kind = if z {
+                        GroupKind::ControlZ
+                    } else {
+                        GroupKind::ControlXy
+                    };
+                    labels.push((
+                        kind,
+                        String::new(),
+                        b.points[b.control[ci].point.0 as usize].name.clone(),
+                    ));
+                }
+            }
+            Scene::Bal(p) => {
+                for &(c, pt, _) in &p.observations {
+                    labels.push((GroupKind::Image, c.to_string(), pt.to_string()));
+                }
+            }
+        }
+        labels
+    }
+
+    /// Column names of the image table (after `image`).
+    pub fn image_columns(&self) -> &'static [&'static str] {
+        match &self.scene {
+            Scene::Block(_) => &["X0", "Y0", "Z0", "omega", "phi", "kappa"],
+            Scene::Bal(_) => &["w1", "w2", "w3", "t1", "t2", "t3", "f", "k1", "k2"],
+        }
+    }
+
+    /// The adjusted image parameters; angles of blocks divided by `angle_to_radians`.
+    pub fn image_rows(&self, angle_to_radians: f64) -> Vec<ImageRow> {
+        match &self.scene {
+            Scene::Block(b) => b
+                .images
+                .iter()
+                .map(|im| {
+                    let o = im.orientation;
+                    let k = angle_to_radians;
+                    (
+                        im.name.clone(),
+                        vec![o[0], o[1], o[2], o[3] / k, o[4] / k, o[5] / k],
+                    )
+                })
+                .collect(),
+            Scene::Bal(p) => p
+                .cameras
+                .iter()
+                .enumerate()
+                .map(|(i, c)| (i.to_string(), c.to_vec()))
+                .collect(),
+        }
+    }
+
+    /// The adjusted points that took part: name, coordinates, rays, resolved.
+    pub fn point_rows(&self) -> Vec<(String, [f64; 3], usize, bool)> {
+        let coords: Vec<(String, [f64; 3])> = match &self.scene {
+            Scene::Block(b) => b.points.iter().map(|p| (p.name.clone(), p.xyz)).collect(),
+            Scene::Bal(p) => p
+                .points
+                .iter()
+                .enumerate()
+                .map(|(i, x)| (i.to_string(), *x))
+                .collect(),
+        };
+        coords
+            .into_iter()
+            .enumerate()
+            .filter(|(i, _)| self.active[*i])
+            .map(|(i, (name, xyz))| (name, xyz, self.rays[i], self.adjustment.resolved[i]))
+            .collect()
+    }
+
+    /// Check points: name and adjusted minus given coordinates.
+    pub fn check_points(&self) -> Vec<(String, [f64; 3])> {
+        let Some(b) = self.block() else {
+            return Vec::new();
+        };
+        b.control
+            .iter()
+            .filter(|c| c.check && self.active[c.point.0 as usize])
+            .map(|c| {
+                let p = &b.points[c.point.0 as usize];
+                (p.name.clone(), std::array::from_fn(|k| p.xyz[k] - c.xyz[k]))
+            })
+            .collect()
+    }
+
+    /// 0.5 times the sum of squared image residuals (image units), over all image groups, or
+    /// over those not flagged as gross errors with `kept_only`.
+    pub fn image_cost(&self, kept_only: bool) -> f64 {
+        let a = &self.adjustment;
+        (0..self.image_count())
+            .filter(|&g| !(kept_only && a.gross[g]))
+            .map(|g| {
+                a.residuals[a.offsets[g]..a.offsets[g + 1]]
+                    .iter()
+                    .map(|v| v * v)
+                    .sum::<f64>()
+            })
+            .sum::<f64>()
+            * 0.5
+    }
+}

@@ -1,0 +1,860 @@
+//! The generic bundle model: image parameter blocks of `B` unknowns, object points of three,
+//! image observations through a camera model ([`Projector`]), and control on the points. The
+//! points are eliminated by the Schur complement; the reduced system goes to [`ReducedSolver`].
+
+use std::time::Instant;
+
+use rayon::prelude::*;
+
+use super::reduced::{BlockPattern, ReducedSolver};
+use super::small::inverse_spd3;
+use crate::robust::{
+    GroupInfo, GroupKind, LinearSolver, Model, ModelFailure, Options, Status, StepReport,
+};
+
+/// A camera model: image coordinates of a point from an image's parameter block.
+pub trait Projector<const B: usize>: Sync {
+    /// Image coordinates of `point` in image `image` with parameters `params`.
+    fn project(&self, image: usize, params: &[f64; B], point: &[f64; 3]) -> [f64; 2];
+    /// Image coordinates with d/d(params) and d/d(point).
+    fn project_with_jacobians(
+        &self,
+        image: usize,
+        params: &[f64; B],
+        point: &[f64; 3],
+    ) -> ([f64; 2], [[f64; B]; 2], [[f64; 3]; 2]);
+    /// The projection centre of an image (for the viewing-distance estimate).
+    fn centre(&self, params: &[f64; B]) -> [f64; 3];
+}
+
+/// One image observation of the generic model.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Observation {
+    /// Image index.
+    pub image: u32,
+    /// Point index.
+    pub point: u32,
+    /// Observed image coordinates.
+    pub xy: [f64; 2],
+    /// A priori weight of the group.
+    pub ap: f64,
+}
+
+/// A control group on one object point: planimetry (X, Y) or height (Z).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PointControl {
+    /// Point index.
+    pub point: u32,
+    /// Height (Z) rather than planimetry (X, Y).
+    pub z: bool,
+    /// Given coordinates (only the observed ones are used).
+    pub given: [f64; 3],
+    /// A priori weight of the group.
+    pub ap: f64,
+}
+
+/// How each iteration's step is taken.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum StepRule {
+    /// Gauss-Newton; only a step that would increase the weighted sum of squares is retried
+    /// with Levenberg-Marquardt damping (good approximations: SPEC.md section 1).
+    GaussNewton,
+    /// Levenberg-Marquardt throughout, the damping carried from step to step (poor starting
+    /// values, no datum: the damping also fixes the gauge).
+    LevenbergMarquardt,
+}
+
+/// The data of a generic bundle problem.
+#[derive(Debug, Clone)]
+pub struct SchurProblem<const B: usize> {
+    /// Parameters of each image.
+    pub params: Vec<[f64; B]>,
+    /// Whether each image's parameters are held fixed.
+    pub fixed: Vec<bool>,
+    /// Object points.
+    pub points: Vec<[f64; 3]>,
+    /// Image observations.
+    pub observations: Vec<Observation>,
+    /// Control groups, after the image groups.
+    pub control: Vec<PointControl>,
+    /// A priori sigma of unit weight.
+    pub sigma_ref: f64,
+    /// The convergence length (flying height); `None`: the viewing-distance estimate.
+    pub length_scale: Option<f64>,
+    /// Parameters the observations cannot fix (7 for a similarity datum without control);
+    /// subtracted from the unknowns in the redundancy.
+    pub gauge_freedom: usize,
+    /// Names of the images and points, for messages.
+    pub image_names: Vec<String>,
+    /// Names of the points, for messages.
+    pub point_names: Vec<String>,
+}
+
+/// Seconds spent in each part of the solver, summed over all iterations.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct Timings {
+    /// Residuals and Jacobians.
+    pub evaluation: f64,
+    /// Point blocks, Schur complement and back substitution.
+    pub schur: f64,
+    /// Factorisation and solution of the reduced system.
+    pub factorization: f64,
+    /// Steps taken (including damped retries).
+    pub solves: usize,
+}
+
+/// Compressed lists: items of entry i are `items[ptr[i]..ptr[i + 1]]`.
+struct Lists {
+    ptr: Vec<usize>,
+    items: Vec<u32>,
+}
+
+impl Lists {
+    fn build(n: usize, keys: impl Iterator<Item = (usize, u32)> + Clone) -> Lists {
+        let mut ptr = vec![0usize; n + 1];
+        for (k, _) in keys.clone() {
+            ptr[k + 1] += 1;
+        }
+        for i in 0..n {
+            ptr[i + 1] += ptr[i];
+        }
+        let mut fill = ptr.clone();
+        let mut items = vec![0u32; ptr[n]];
+        for (k, v) in keys {
+            items[fill[k]] = v;
+            fill[k] += 1;
+        }
+        Lists { ptr, items }
+    }
+    fn get(&self, i: usize) -> &[u32] {
+        &self.items[self.ptr[i]..self.ptr[i + 1]]
+    }
+}
+
+#[derive(Clone, Copy)]
+struct Eval<const B: usize> {
+    v: [f64; 2],
+    jc: [[f64; B]; 2],
+    jp: [[f64; 3]; 2],
+}
+
+/// A linear step: corrections and the decrease of the weighted sum of squares it predicts.
+struct LinearStep<const B: usize> {
+    dc: Vec<[f64; B]>,
+    dp: Vec<[f64; 3]>,
+    predicted: f64,
+}
+
+/// The generic bundle model, ready for the schedule.
+pub struct SchurModel<const B: usize, P: Projector<B>> {
+    problem: SchurProblem<B>,
+    projector: P,
+    groups: Vec<GroupInfo>,
+    /// Reduced-system index of each image (None: fixed).
+    free: Vec<Option<u32>>,
+    /// Observations in slot order (sorted by point); slot s holds observation `slot_obs[s]`.
+    slot_obs: Vec<u32>,
+    /// Slots of each point (contiguous).
+    point_slots: Vec<(usize, usize)>,
+    /// Slots of each free image.
+    image_slots: Lists,
+    /// Control groups of each point.
+    point_control: Lists,
+    control_offsets: Vec<usize>,
+    /// Slot pairs of each block of the reduced system.
+    block_pairs: Lists,
+    pair_slots: Vec<(u32, u32)>,
+    diagonal_block: Vec<bool>,
+    solver: ReducedSolver,
+    rays: Vec<usize>,
+    active: Vec<bool>,
+    length_scale: f64,
+    resolve_bound: f64,
+    max_retries: usize,
+    rule: StepRule,
+    lambda: f64,
+    timings: Timings,
+}
+
+impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
+    /// Prepare the model; `options` gives the linear solver, the resolve bound and the retries.
+    pub fn new(
+        problem: SchurProblem<B>,
+        projector: P,
+        options: &Options,
+        rule: StepRule,
+    ) -> Result<Self, String> {
+        let n_points = problem.points.len();
+        let mut rays = vec![0usize; n_points];
+        for o in &problem.observations {
+            rays[o.point as usize] += 1;
+        }
+        let active: Vec<bool> = rays.iter().map(|&r| r > 0).collect();
+        let mut groups: Vec<GroupInfo> = problem
+            .observations
+            .iter()
+            .map(|o| GroupInfo {
+                kind: GroupKind::Image,
+                components: 2,
+                ap: o.ap,
+                rays: rays[o.point as usize],
+            })
+            .collect();
+        let mut control_offsets = Vec::with_capacity(problem.control.len());
+        let mut at = 2 * problem.observations.len();
+        for c in &problem.control {
+            let (kind, components) = if c.z {
+                (GroupKind::ControlZ, 1)
+            } else {
+                (GroupKind::ControlXy, 2)
+            };
+            groups.push(GroupInfo {
+                kind,
+                components,
+                ap: c.ap,
+                rays: 0,
+            });
+            control_offsets.push(at);
+            at += components;
+        }
+        let mut next = 0u32;
+        let free: Vec<Option<u32>> = problem
+            .fixed
+            .iter()
+            .map(|&fixed| {
+                (!fixed).then(|| {
+                    next += 1;
+                    next - 1
+                })
+            })
+            .collect();
+        let n_free = next as usize;
+        let by_point = Lists::build(
+            n_points,
+            problem
+                .observations
+                .iter()
+                .enumerate()
+                .map(|(k, o)| (o.point as usize, k as u32)),
+        );
+        let slot_obs = by_point.items.clone();
+        let point_slots: Vec<(usize, usize)> = (0..n_points)
+            .map(|i| (by_point.ptr[i], by_point.ptr[i + 1]))
+            .collect();
+        let image_of_slot = |s: usize| problem.observations[slot_obs[s] as usize].image as usize;
+        let image_slots = Lists::build(
+            n_free,
+            (0..slot_obs.len())
+                .filter_map(|s| free[image_of_slot(s)].map(|f| (f as usize, s as u32))),
+        );
+        let point_control = Lists::build(
+            n_points,
+            problem
+                .control
+                .iter()
+                .enumerate()
+                .map(|(k, c)| (c.point as usize, k as u32)),
+        );
+
+        // Pairs of slots of one point in two free images make the blocks of the reduced system.
+        let mut pairs: Vec<(u32, u32, u32, u32)> = Vec::new(); // (col, row, slot_row, slot_col)
+        for &(start, end) in &point_slots {
+            for a in start..end {
+                let Some(fa) = free[image_of_slot(a)] else {
+                    continue;
+                };
+                for b in start..end {
+                    let Some(fb) = free[image_of_slot(b)] else {
+                        continue;
+                    };
+                    if fa <= fb {
+                        pairs.push((fb, fa, a as u32, b as u32));
+                    }
+                }
+            }
+        }
+        pairs.sort_unstable();
+        // Every free image has its diagonal block, even without observations (then singular).
+        let mut col_ptr = vec![0usize; n_free + 1];
+        let mut rows = Vec::new();
+        let mut block_of_pair = Vec::with_capacity(pairs.len());
+        let mut k = 0;
+        for j in 0..n_free as u32 {
+            let mut last_row = None;
+            while k < pairs.len() && pairs[k].0 == j {
+                if last_row != Some(pairs[k].1) {
+                    rows.push(pairs[k].1 as usize);
+                    last_row = Some(pairs[k].1);
+                }
+                block_of_pair.push(rows.len() - 1);
+                k += 1;
+            }
+            if last_row != Some(j) {
+                rows.push(j as usize);
+            }
+            col_ptr[j as usize + 1] = rows.len();
+        }
+        let block_pairs = Lists::build(
+            rows.len(),
+            block_of_pair
+                .iter()
+                .enumerate()
+                .map(|(p, &b)| (b, p as u32)),
+        );
+        let pair_slots: Vec<(u32, u32)> = pairs.iter().map(|p| (p.2, p.3)).collect();
+        let mut diagonal_block = vec![false; rows.len()];
+        for j in 0..n_free {
+            diagonal_block[col_ptr[j + 1] - 1] = true;
+        }
+        let pattern = BlockPattern {
+            b: B,
+            n: n_free,
+            col_ptr,
+            rows,
+        };
+        let sparse = match options.linear_solver {
+            LinearSolver::Dense => false,
+            LinearSolver::Sparse => true,
+            LinearSolver::Auto => {
+                n_free * B > 600
+                    && (pattern.rows.len() as f64) < 0.3 * (n_free * (n_free + 1) / 2) as f64
+            }
+        };
+        let solver = ReducedSolver::new(pattern, sparse)?;
+        let length_scale = match problem.length_scale {
+            Some(h) => h,
+            None => viewing_distance(&problem, &projector),
+        };
+        Ok(SchurModel {
+            problem,
+            projector,
+            groups,
+            free,
+            slot_obs,
+            point_slots,
+            image_slots,
+            point_control,
+            control_offsets,
+            block_pairs,
+            pair_slots,
+            diagonal_block,
+            solver,
+            rays,
+            active,
+            length_scale,
+            resolve_bound: options.sigma0_min_weight,
+            max_retries: options.max_damping_retries,
+            rule,
+            lambda: 1e-4,
+            timings: Timings::default(),
+        })
+    }
+
+    /// The problem with the current estimate.
+    pub fn problem(&self) -> &SchurProblem<B> {
+        &self.problem
+    }
+
+    /// Consume the model, returning the problem with the adjusted values.
+    pub fn into_problem(self) -> SchurProblem<B> {
+        self.problem
+    }
+
+    /// Image observations per point.
+    pub fn rays(&self) -> &[usize] {
+        &self.rays
+    }
+
+    /// Time spent so far.
+    pub fn timings(&self) -> Timings {
+        self.timings
+    }
+
+    /// Whether the reduced system is solved by the sparse Cholesky.
+    pub fn is_sparse(&self) -> bool {
+        self.solver.is_sparse()
+    }
+
+    fn evaluate_slots(&self, params: &[[f64; B]], points: &[[f64; 3]]) -> Vec<Eval<B>> {
+        let obs = &self.problem.observations;
+        self.slot_obs
+            .par_iter()
+            .map(|&k| {
+                let o = &obs[k as usize];
+                let (xy, jc, jp) = self.projector.project_with_jacobians(
+                    o.image as usize,
+                    &params[o.image as usize],
+                    &points[o.point as usize],
+                );
+                Eval {
+                    v: [o.xy[0] - xy[0], o.xy[1] - xy[1]],
+                    jc,
+                    jp,
+                }
+            })
+            .collect()
+    }
+
+    fn residuals_at(&self, params: &[[f64; B]], points: &[[f64; 3]], out: &mut [f64]) {
+        let obs = &self.problem.observations;
+        let n_obs = obs.len();
+        out[..2 * n_obs]
+            .par_chunks_mut(2)
+            .zip(obs.par_iter())
+            .for_each(|(v, o)| {
+                let xy = self.projector.project(
+                    o.image as usize,
+                    &params[o.image as usize],
+                    &points[o.point as usize],
+                );
+                v[0] = o.xy[0] - xy[0];
+                v[1] = o.xy[1] - xy[1];
+            });
+        for (c, &at) in self.problem.control.iter().zip(&self.control_offsets) {
+            let x = &points[c.point as usize];
+            if c.z {
+                out[at] = c.given[2] - x[2];
+            } else {
+                out[at] = c.given[0] - x[0];
+                out[at + 1] = c.given[1] - x[1];
+            }
+        }
+    }
+
+    fn weighted_ss(&self, weights: &[f64], v: &[f64]) -> f64 {
+        let n_obs = self.problem.observations.len();
+        let images: f64 = weights[..n_obs]
+            .par_iter()
+            .zip(v[..2 * n_obs].par_chunks(2))
+            .map(|(w, c)| w * (c[0] * c[0] + c[1] * c[1]))
+            .sum();
+        let control: f64 = self
+            .problem
+            .control
+            .iter()
+            .zip(&self.control_offsets)
+            .enumerate()
+            .map(|(k, (c, &at))| {
+                let ss = if c.z {
+                    v[at] * v[at]
+                } else {
+                    v[at] * v[at] + v[at + 1] * v[at + 1]
+                };
+                weights[n_obs + k] * ss
+            })
+            .sum();
+        images + control
+    }
+
+    /// One linear solve with Marquardt damping `lambda` (0: Gauss-Newton).
+    fn solve_corrections(
+        &mut self,
+        evals: &[Eval<B>],
+        weights: &[f64],
+        v: &[f64],
+        lambda: f64,
+    ) -> Result<LinearStep<B>, ModelFailure> {
+        let t0 = Instant::now();
+        let n_obs = self.problem.observations.len();
+        let slot_weight = |s: usize| weights[self.slot_obs[s] as usize];
+        let point_of_slot =
+            |s: usize| self.problem.observations[self.slot_obs[s] as usize].point as usize;
+        // Point blocks V (damped), right-hand sides b_p, V^-1, and the undamped diagonal.
+        let point_blocks: Vec<Option<([f64; 9], [f64; 3], [f64; 3])>> =
+            (0..self.problem.points.len())
+                .into_par_iter()
+                .map(|i| {
+                    if !self.active[i] {
+                        return Some(([0.0; 9], [0.0; 3], [0.0; 3]));
+                    }
+                    let (s0, s1) = self.point_slots[i];
+                    let mut m = [0.0; 9];
+                    let mut bp = [0.0; 3];
+                    for s in s0..s1 {
+                        let (e, w) = (&evals[s], slot_weight(s));
+                        for r in 0..2 {
+                            for a in 0..3 {
+                                bp[a] += w * e.jp[r][a] * e.v[r];
+                                for c in 0..3 {
+                                    m[a * 3 + c] += w * e.jp[r][a] * e.jp[r][c];
+                                }
+                            }
+                        }
+                    }
+                    for &cg in self.point_control.get(i) {
+                        let c = &self.problem.control[cg as usize];
+                        let at = self.control_offsets[cg as usize];
+                        let w = weights[n_obs + cg as usize];
+                        if c.z {
+                            m[8] += w;
+                            bp[2] += w * v[at];
+                        } else {
+                            m[0] += w;
+                            m[4] += w;
+                            bp[0] += w * v[at];
+                            bp[1] += w * v[at + 1];
+                        }
+                    }
+                    let diag = [m[0], m[4], m[8]];
+                    for a in 0..3 {
+                        m[a * 4] *= 1.0 + lambda;
+                    }
+                    inverse_spd3(&m).map(|inv| (inv, bp, diag))
+                })
+                .collect();
+        let mut vinv = Vec::with_capacity(point_blocks.len());
+        let mut bpt = Vec::with_capacity(point_blocks.len());
+        let mut vdiag = Vec::with_capacity(point_blocks.len());
+        for (i, r) in point_blocks.into_iter().enumerate() {
+            let Some((m, b, d)) = r else {
+                return Err(ModelFailure {
+                    kind: Status::Singular,
+                    message: format!("the normal equations of point '{}' are singular (its rays and control do not fix it)", self.problem.point_names[i]),
+                });
+            };
+            vinv.push(m);
+            bpt.push(b);
+            vdiag.push(d);
+        }
+        // Per slot: W = w Jc^T Jp (B x 3) and Y = W V^-1.
+        let wy: Vec<([[f64; 3]; B], [[f64; 3]; B])> = (0..self.slot_obs.len())
+            .into_par_iter()
+            .map(|s| {
+                let (e, w) = (&evals[s], slot_weight(s));
+                let mut wm = [[0.0; 3]; B];
+                for a in 0..B {
+                    for c in 0..3 {
+                        wm[a][c] = w * (e.jc[0][a] * e.jp[0][c] + e.jc[1][a] * e.jp[1][c]);
+                    }
+                }
+                let vi = &vinv[point_of_slot(s)];
+                let mut y = [[0.0; 3]; B];
+                for a in 0..B {
+                    for c in 0..3 {
+                        y[a][c] = wm[a][0] * vi[c] + wm[a][1] * vi[3 + c] + wm[a][2] * vi[6 + c];
+                    }
+                }
+                (wm, y)
+            })
+            .collect();
+        // Reduced blocks S_ij = U_ij - sum Y_a W_b^T, flat row-major B x B each.
+        let n_blocks = self.solver.pattern().rows.len();
+        let mut blocks = vec![0.0; n_blocks * B * B];
+        let udiag_of_block: Vec<[f64; B]> = blocks
+            .par_chunks_mut(B * B)
+            .enumerate()
+            .map(|(k, s)| {
+                // Accumulate in fixed-size arrays: no bounds checks, so the loops vectorise.
+                let mut acc = [[0.0; B]; B];
+                let mut u = [[0.0; B]; B];
+                for &p in self.block_pairs.get(k) {
+                    let (a, b) = self.pair_slots[p as usize];
+                    let (a, b) = (a as usize, b as usize);
+                    let ya = &wy[a].1;
+                    let wb = &wy[b].0;
+                    for r in 0..B {
+                        let y = ya[r];
+                        for c in 0..B {
+                            acc[r][c] -= y[0] * wb[c][0] + y[1] * wb[c][1] + y[2] * wb[c][2];
+                        }
+                    }
+                    if a == b {
+                        let (e, w) = (&evals[a], slot_weight(a));
+                        let (j0, j1) = (&e.jc[0], &e.jc[1]);
+                        for r in 0..B {
+                            let (x0, x1) = (w * j0[r], w * j1[r]);
+                            for c in 0..B {
+                                u[r][c] += x0 * j0[c] + x1 * j1[c];
+                            }
+                        }
+                    }
+                }
+                let mut diag = [0.0; B];
+                if self.diagonal_block[k] {
+                    for r in 0..B {
+                        diag[r] = u[r][r];
+                        u[r][r] *= 1.0 + lambda;
+                        for c in 0..B {
+                            acc[r][c] += u[r][c];
+                        }
+                    }
+                }
+                for (row, out) in acc.iter().zip(s.chunks_exact_mut(B)) {
+                    out.copy_from_slice(row);
+                }
+                diag
+            })
+            .collect();
+        // Gradient per free image and the reduced right-hand side.
+        let grads: Vec<([f64; B], [f64; B])> = (0..self.solver.pattern().n)
+            .into_par_iter()
+            .map(|j| {
+                let mut g = [0.0; B];
+                let mut rhs = [0.0; B];
+                for &s in self.image_slots.get(j) {
+                    let s = s as usize;
+                    let (e, w) = (&evals[s], slot_weight(s));
+                    let y = &wy[s].1;
+                    let bp = &bpt[point_of_slot(s)];
+                    for a in 0..B {
+                        let ga = w * (e.jc[0][a] * e.v[0] + e.jc[1][a] * e.v[1]);
+                        g[a] += ga;
+                        rhs[a] += ga - (y[a][0] * bp[0] + y[a][1] * bp[1] + y[a][2] * bp[2]);
+                    }
+                }
+                (g, rhs)
+            })
+            .collect();
+        let rhs: Vec<f64> = grads.iter().flat_map(|(_, r)| r.iter().copied()).collect();
+        let t1 = Instant::now();
+        let x = self.solver.solve(&blocks, &rhs).map_err(|e| {
+            let which = e.index.and_then(|i| {
+                let f = (i / B) as u32;
+                self.free.iter().position(|&x| x == Some(f)).map(|image| format!(" (at the parameters of image '{}')", self.problem.image_names[image]))
+            });
+            ModelFailure {
+                kind: Status::Singular,
+                message: format!("the reduced normal equations are singular{}: the datum or the geometry is insufficient", which.unwrap_or_default()),
+            }
+        })?;
+        let t2 = Instant::now();
+        let dc: Vec<[f64; B]> = self
+            .free
+            .iter()
+            .map(|f| match f {
+                Some(f) => std::array::from_fn(|a| x[*f as usize * B + a]),
+                None => [0.0; B],
+            })
+            .collect();
+        let dp: Vec<[f64; 3]> = (0..self.problem.points.len())
+            .into_par_iter()
+            .map(|i| {
+                if !self.active[i] {
+                    return [0.0; 3];
+                }
+                let mut r = bpt[i];
+                let (s0, s1) = self.point_slots[i];
+                for s in s0..s1 {
+                    let image = self.problem.observations[self.slot_obs[s] as usize].image as usize;
+                    if self.free[image].is_none() {
+                        continue;
+                    }
+                    let d = &dc[image];
+                    let w = &wy[s].0;
+                    for (c, rc) in r.iter_mut().enumerate() {
+                        *rc -= (0..B).map(|a| w[a][c] * d[a]).sum::<f64>();
+                    }
+                }
+                let vi = &vinv[i];
+                [
+                    vi[0] * r[0] + vi[1] * r[1] + vi[2] * r[2],
+                    vi[3] * r[0] + vi[4] * r[1] + vi[5] * r[2],
+                    vi[6] * r[0] + vi[7] * r[1] + vi[8] * r[2],
+                ]
+            })
+            .collect();
+        // Predicted decrease of the weighted sum of squares: h^T g + lambda h^T D h.
+        let mut predicted = 0.0;
+        for (j, f) in self.free.iter().enumerate() {
+            if let Some(f) = f {
+                let (g, _) = &grads[*f as usize];
+                let k = self.solver.pattern().diagonal(*f as usize);
+                let d = &udiag_of_block[k];
+                for a in 0..B {
+                    predicted += dc[j][a] * g[a] + lambda * d[a] * dc[j][a] * dc[j][a];
+                }
+            }
+        }
+        for i in 0..dp.len() {
+            for a in 0..3 {
+                predicted += dp[i][a] * bpt[i][a] + lambda * vdiag[i][a] * dp[i][a] * dp[i][a];
+            }
+        }
+        let t3 = Instant::now();
+        self.timings.schur += (t1 - t0).as_secs_f64() + (t3 - t2).as_secs_f64();
+        self.timings.factorization += (t2 - t1).as_secs_f64();
+        self.timings.solves += 1;
+        Ok(LinearStep { dc, dp, predicted })
+    }
+}
+
+/// The median over images of the distance from the projection centre to the median of the
+/// points it observes (SPEC.md section 6).
+fn viewing_distance<const B: usize, P: Projector<B>>(
+    problem: &SchurProblem<B>,
+    projector: &P,
+) -> f64 {
+    let mut per_image: Vec<Vec<[f64; 3]>> = vec![Vec::new(); problem.params.len()];
+    for o in &problem.observations {
+        per_image[o.image as usize].push(problem.points[o.point as usize]);
+    }
+    let mut distances: Vec<f64> = per_image
+        .iter()
+        .enumerate()
+        .filter(|(_, pts)| !pts.is_empty())
+        .map(|(i, pts)| {
+            let m: Vec<f64> = (0..3)
+                .map(|k| median(pts.iter().map(|p| p[k]).collect()))
+                .collect();
+            let c = projector.centre(&problem.params[i]);
+            ((m[0] - c[0]).powi(2) + (m[1] - c[1]).powi(2) + (m[2] - c[2]).powi(2)).sqrt()
+        })
+        .filter(|d| d.is_finite())
+        .collect();
+    if distances.is_empty() {
+        return 1.0;
+    }
+    distances.sort_by(f64::total_cmp);
+    median(distances)
+}
+
+/// The median of a list (the mean of the middle two for an even count).
+pub(crate) fn median(mut values: Vec<f64>) -> f64 {
+    values.sort_by(f64::total_cmp);
+    let n = values.len();
+    if n == 0 {
+        return f64::NAN;
+    }
+    if n % 2 == 1 {
+        values[n / 2]
+    } else {
+        0.5 * (values[n / 2 - 1] + values[n / 2])
+    }
+}
+
+impl<const B: usize, P: Projector<B>> Model for SchurModel<B, P> {
+    fn groups(&self) -> &[GroupInfo] {
+        &self.groups
+    }
+
+    fn sigma_ref(&self) -> f64 {
+        self.problem.sigma_ref
+    }
+
+    fn free_unknowns(&self) -> usize {
+        let u = B * self.solver.pattern().n + 3 * self.active.iter().filter(|&&a| a).count();
+        u.saturating_sub(self.problem.gauge_freedom)
+    }
+
+    fn length_scale(&self) -> f64 {
+        self.length_scale
+    }
+
+    fn residuals(&self, out: &mut [f64]) {
+        self.residuals_at(&self.problem.params, &self.problem.points, out);
+    }
+
+    fn step(
+        &mut self,
+        weights: &[f64],
+        p: &[f64],
+        residuals: &mut [f64],
+    ) -> Result<StepReport, ModelFailure> {
+        let t0 = Instant::now();
+        // `residuals` holds those of the current estimate (the schedule keeps them current).
+        let evals = self.evaluate_slots(&self.problem.params, &self.problem.points);
+        self.timings.evaluation += t0.elapsed().as_secs_f64();
+        let before = self.weighted_ss(weights, residuals);
+        let resolved = self.resolved(p);
+        let mut lambda = match self.rule {
+            StepRule::GaussNewton => 0.0,
+            StepRule::LevenbergMarquardt => self.lambda,
+        };
+        let mut trial = vec![0.0; residuals.len()];
+        for attempt in 0..=self.max_retries {
+            let step = match self.solve_corrections(&evals, weights, residuals, lambda) {
+                Ok(step) => step,
+                // Without a datum the undamped system is singular (the gauge): damp more.
+                Err(_)
+                    if self.rule == StepRule::LevenbergMarquardt && attempt < self.max_retries =>
+                {
+                    lambda *= 10.0;
+                    continue;
+                }
+                Err(e) => return Err(e),
+            };
+            let new_c: Vec<[f64; B]> = self
+                .problem
+                .params
+                .iter()
+                .zip(&step.dc)
+                .map(|(o, d)| std::array::from_fn(|k| o[k] + d[k]))
+                .collect();
+            let new_p: Vec<[f64; 3]> = self
+                .problem
+                .points
+                .iter()
+                .zip(&step.dp)
+                .map(|(x, d)| std::array::from_fn(|k| x[k] + d[k]))
+                .collect();
+            let t = Instant::now();
+            self.residuals_at(&new_c, &new_p, &mut trial);
+            self.timings.evaluation += t.elapsed().as_secs_f64();
+            let after = self.weighted_ss(weights, &trial);
+            if after.is_finite() && after <= before * (1.0 + 1e-10) + f64::MIN_POSITIVE {
+                let max_correction = step
+                    .dp
+                    .iter()
+                    .zip(&resolved)
+                    .filter(|(_, &r)| r)
+                    .map(|(d, _)| d[0].abs().max(d[1].abs()).max(d[2].abs()))
+                    .fold(0.0, f64::max);
+                if self.rule == StepRule::LevenbergMarquardt {
+                    // Nielsen's update from the gain ratio of actual to predicted decrease.
+                    let rho = if step.predicted > 0.0 {
+                        (before - after) / step.predicted
+                    } else {
+                        0.0
+                    };
+                    let factor = (1.0 - (2.0 * rho - 1.0).powi(3)).max(1.0 / 3.0);
+                    self.lambda = (lambda * factor).max(1e-10);
+                }
+                self.problem.params = new_c;
+                self.problem.points = new_p;
+                residuals.copy_from_slice(&trial);
+                let relative_decrease = if before > 0.0 {
+                    (before - after) / before
+                } else {
+                    0.0
+                };
+                return Ok(StepReport {
+                    max_correction,
+                    damped: attempt > 0 || lambda > 0.0,
+                    relative_decrease,
+                });
+            }
+            lambda = if lambda == 0.0 { 1e-4 } else { lambda * 10.0 };
+        }
+        Err(ModelFailure {
+            kind: Status::Diverged,
+            message: format!(
+                "no step reduced the weighted sum of squares ({before:.6e}), even with damping"
+            ),
+        })
+    }
+
+    fn resolved(&self, p: &[f64]) -> Vec<bool> {
+        let n_obs = self.problem.observations.len();
+        let bound = self.resolve_bound;
+        (0..self.problem.points.len())
+            .into_par_iter()
+            .map(|i| {
+                let (s0, s1) = self.point_slots[i];
+                let images = (s0..s1)
+                    .filter(|&s| p[self.slot_obs[s] as usize] >= bound)
+                    .count();
+                let (mut xy, mut z) = (false, false);
+                for &cg in self.point_control.get(i) {
+                    if p[n_obs + cg as usize] >= bound {
+                        if self.problem.control[cg as usize].z {
+                            z = true;
+                        } else {
+                            xy = true;
+                        }
+                    }
+                }
+                images >= 2 || (images == 1 && (xy || z)) || (xy && z)
+            })
+            .collect()
+    }
+}

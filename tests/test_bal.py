@@ -1,0 +1,112 @@
+"""BAL problems: reading, least squares, the Danish method, export, errors."""
+
+import math
+from pathlib import Path
+
+import krarup
+import numpy as np
+import pytest
+
+DATA = Path(__file__).parent / "data"
+
+
+def rodrigues(w, x):
+    """R(w) x for angle-axis w, written independently of the engine."""
+    theta = np.linalg.norm(w)
+    if theta < 1e-12:
+        return x + np.cross(w, x)
+    k = w / theta
+    return (
+        x * math.cos(theta)
+        + np.cross(k, x) * math.sin(theta)
+        + k * np.dot(k, x) * (1 - math.cos(theta))
+    )
+
+
+def bal_project(cam, x):
+    p = rodrigues(cam[:3], x) + cam[3:6]
+    q = -p[:2] / p[2]
+    r2 = q @ q
+    return cam[6] * (1 + cam[7] * r2 + cam[8] * r2 * r2) * q
+
+
+def write_bal(path, cams, pts, obs):
+    lines = [f"{len(cams)} {len(pts)} {len(obs)}"]
+    lines += [f"{c} {p} {float(x)!r} {float(y)!r}" for c, p, (x, y) in obs]
+    lines += [repr(float(v)) for cam in cams for v in cam]
+    lines += [repr(float(v)) for pt in pts for v in pt]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def synthetic(tmp_path, seed=0, noise=0.5, outliers=()):
+    """A ring of 8 cameras looking at a cloud of points, BAL conventions (camera looks down -z)."""
+    rng = np.random.default_rng(seed)
+    cams, pts, obs = [], rng.uniform(-1, 1, (150, 3)), []
+    for i in range(8):
+        a = 2 * math.pi * i / 8 * 0.25
+        # rotation about y by a, camera 6 units away on its +z axis
+        w = np.array([0.0, a, 0.0])
+        centre = np.array([6 * math.sin(-a), 0.0, 6 * math.cos(-a)])
+        t = -rodrigues(w, centre)
+        cams.append(np.r_[w, t, 800.0, -0.02, 0.001])
+    for j, x in enumerate(pts):
+        for i, cam in enumerate(cams):
+            obs.append((i, j, bal_project(cam, x) + rng.normal(0, noise, 2)))
+    for k, size in outliers:
+        i, j, xy = obs[k]
+        obs[k] = (i, j, xy + size)
+    start_cams = [c + np.r_[rng.normal(0, 1e-3, 6), 5.0, 0.0, 0.0] for c in cams]
+    start_pts = pts + rng.normal(0, 0.02, pts.shape)
+    path = tmp_path / "synthetic.txt"
+    write_bal(path, start_cams, start_pts, obs)
+    return path, obs
+
+
+def test_tiny_file_reads_and_is_reported_as_underdetermined():
+    project = krarup.read_project(DATA / "dubrovnik-3-7-pre.txt")
+    assert project.format == "bal"
+    assert project.counts["images"] == 3 and project.counts["image_observations"] == 19
+    result = krarup.adjust(project, method="least_squares")
+    # 38 coordinates for 27 camera + 21 point unknowns less the 7 of the gauge
+    assert result.status == "no_redundancy"
+    assert "-3" in result.message
+
+
+def test_least_squares_reaches_the_noise_level_and_exports(tmp_path):
+    path, obs = synthetic(tmp_path)
+    result = krarup.adjust(path, method="least_squares")
+    assert result.status == "converged"
+    n = 2 * len(obs)
+    u = 8 * 9 + 150 * 3 - 7
+    # E[2 cost] = (n - u) sigma^2 for sigma = 0.5 px
+    assert result.cost == pytest.approx(0.5 * (n - u) * 0.25, rel=0.15)
+    assert result.sigma0 == pytest.approx(0.5, rel=0.1)
+    assert result.redundancy == n - u
+    out = tmp_path / "adjusted.txt"
+    result.export(out)
+    again = krarup.adjust(out, method="least_squares")
+    assert again.cost == pytest.approx(result.cost, rel=1e-6)
+    assert len(again.trace) <= 2
+
+
+def test_danish_method_flags_the_outliers(tmp_path):
+    planted = [(5, 25.0), (40, -30.0), (333, 20.0), (700, 40.0)]
+    path, obs = synthetic(tmp_path, seed=1, outliers=planted)
+    ls = krarup.adjust(path, method="least_squares")
+    danish = krarup.adjust(path, method="danish")
+    assert danish.status == "converged"
+    assert ls.sigma0 > 2 * danish.sigma0
+    assert danish.sigma0 == pytest.approx(0.5, rel=0.15)
+    flagged = set(np.flatnonzero(danish.gross))
+    assert {k for k, _ in planted} <= flagged
+    assert len(flagged) <= len(planted) + 2
+    assert danish.cost_kept < danish.cost
+
+
+def test_bad_bal_names_the_line(tmp_path):
+    bad = tmp_path / "bad.txt"
+    bad.write_text("1 2 2\n0 0 1.0 2.0\n0 5 1.0 2.0\n")
+    with pytest.raises(krarup.InputError) as info:
+        krarup.read_project(bad)
+    assert info.value.line == 3 and info.value.field == "point_index"
+    assert "bad.txt" in str(info.value)
