@@ -94,3 +94,30 @@ fn runs_are_identical() {
     assert_eq!(a.adjustment.sigma0.to_bits(), b.adjustment.sigma0.to_bits());
     assert_eq!(a.block().map(|x| &x.points), b.block().map(|x| &x.points));
 }
+
+#[test]
+fn every_linear_solver_gives_the_same_adjustment() {
+    let project = read_project(&demo_dir()).expect("the demo project reads");
+    let run_with = |solver: &str| {
+        let mut options = project.options.clone();
+        options.set("linear_solver", solver).unwrap();
+        options.set("cg_tolerance", "1e-12").unwrap();
+        adjust(project.block.clone(), &options, &mut |_| {}).unwrap()
+    };
+    let dense = run_with("dense");
+    for solver in ["sparse", "iterative"] {
+        let other = run_with(solver);
+        assert_eq!(other.adjustment.gross, dense.adjustment.gross, "{solver}");
+        assert!(
+            (other.adjustment.sigma0 / dense.adjustment.sigma0 - 1.0).abs() < 1e-8,
+            "{solver}"
+        );
+        let (a, b) = (other.block().unwrap(), dense.block().unwrap());
+        for (p, q) in a.points.iter().zip(&b.points) {
+            for k in 0..3 {
+                assert!((p.xyz[k] - q.xyz[k]).abs() < 1e-6, "{solver}");
+            }
+        }
+    }
+    assert!(run_with("iterative").timings.cg_iterations > 0);
+}

@@ -65,19 +65,23 @@ pub enum LinearSolver {
     Dense,
     /// Sparse Cholesky (faer), symbolic analysis once.
     Sparse,
+    /// Conjugate gradients with the Schur-Jacobi preconditioner (inexact steps).
+    Iterative,
 }
 
 impl LinearSolver {
-    const ALL: [LinearSolver; 3] = [
+    const ALL: [LinearSolver; 4] = [
         LinearSolver::Auto,
         LinearSolver::Dense,
         LinearSolver::Sparse,
+        LinearSolver::Iterative,
     ];
     fn name(self) -> &'static str {
         match self {
             LinearSolver::Auto => "auto",
             LinearSolver::Dense => "dense",
             LinearSolver::Sparse => "sparse",
+            LinearSolver::Iterative => "iterative",
         }
     }
 }
@@ -94,7 +98,9 @@ impl FromStr for LinearSolver {
         LinearSolver::ALL
             .into_iter()
             .find(|m| m.name() == s)
-            .ok_or_else(|| format!("unknown linear_solver '{s}' (expected auto, dense or sparse)"))
+            .ok_or_else(|| {
+                format!("unknown linear_solver '{s}' (expected auto, dense, sparse or iterative)")
+            })
     }
 }
 
@@ -158,6 +164,10 @@ pub struct Options {
     pub lp_norm: f64,
     /// Linear solver of the reduced system.
     pub linear_solver: LinearSolver,
+    /// Relative residual at which conjugate gradients stop (iterative linear solver).
+    pub cg_tolerance: f64,
+    /// Iteration limit of conjugate gradients per solve.
+    pub cg_max_iterations: usize,
     /// Levenberg-Marquardt retries of a step that increased the weighted sum of squares.
     pub max_damping_retries: usize,
 }
@@ -192,6 +202,8 @@ impl Default for Options {
             function_tolerance: 0.0,
             lp_norm: 1.0,
             linear_solver: LinearSolver::Auto,
+            cg_tolerance: 1e-8,
+            cg_max_iterations: 500,
             max_damping_retries: 10,
         }
     }
@@ -227,7 +239,7 @@ fn parse_bool(name: &str, value: &str) -> Result<bool, String> {
 
 impl Options {
     /// The names of all options, as accepted by [`Options::set`].
-    pub const NAMES: [&'static str; 28] = [
+    pub const NAMES: [&'static str; 30] = [
         "method",
         "ls_iterations",
         "ls_max_iterations",
@@ -255,6 +267,8 @@ impl Options {
         "function_tolerance",
         "lp_norm",
         "linear_solver",
+        "cg_tolerance",
+        "cg_max_iterations",
         "max_damping_retries",
     ];
 
@@ -290,6 +304,8 @@ impl Options {
             "lp_norm" => self.lp_norm = parse_number(name, v)?,
             "function_tolerance" => self.function_tolerance = parse_number(name, v)?,
             "linear_solver" => self.linear_solver = v.trim().parse()?,
+            "cg_tolerance" => self.cg_tolerance = parse_number(name, v)?,
+            "cg_max_iterations" => self.cg_max_iterations = parse_count(name, v)?,
             "max_damping_retries" => self.max_damping_retries = parse_count(name, v)?,
             _ => {
                 return Err(format!(
@@ -324,7 +340,11 @@ impl Options {
                 ));
             }
         }
+        if self.cg_max_iterations == 0 {
+            return Err("option 'cg_max_iterations' must be at least 1".into());
+        }
         let unit = [
+            ("cg_tolerance", self.cg_tolerance),
             ("function_tolerance", self.function_tolerance),
             ("drastic_extra_decrease", self.drastic_extra_decrease),
             ("normal_weight_floor", self.normal_weight_floor),

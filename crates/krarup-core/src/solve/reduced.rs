@@ -33,8 +33,29 @@ pub struct NotPositiveDefinite {
     pub index: Option<usize>,
 }
 
+/// Which factorisation (or iteration) solves the reduced system.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SolverKind {
+    /// Dense Cholesky.
+    Dense,
+    /// Sparse Cholesky, symbolic analysis once.
+    Sparse,
+    /// Conjugate gradients preconditioned with the inverse diagonal blocks (Schur-Jacobi),
+    /// stopped at a relative residual of `tolerance` (an inexact step) or `max_iterations`.
+    Iterative {
+        /// Relative residual at which to stop.
+        tolerance: f64,
+        /// Iteration limit.
+        max_iterations: usize,
+    },
+}
+
 enum Factor {
     Dense,
+    Iterative {
+        tolerance: f64,
+        max_iterations: usize,
+    },
     Sparse {
         symbolic: SymbolicSparseColMat<usize>,
         llt_symbolic: SymbolicLlt<usize>,
@@ -48,16 +69,42 @@ enum Factor {
 pub struct ReducedSolver {
     pattern: BlockPattern,
     factor: Factor,
+    /// Conjugate-gradient iterations, summed over all solves.
+    cg_iterations: usize,
 }
 
 impl ReducedSolver {
     /// Prepare a solver; `sparse` selects the sparse Cholesky.
-    pub fn new(pattern: BlockPattern, sparse: bool) -> Result<Self, String> {
-        if !sparse || pattern.n == 0 {
-            return Ok(ReducedSolver {
-                pattern,
-                factor: Factor::Dense,
-            });
+    pub fn new(pattern: BlockPattern, kind: SolverKind) -> Result<Self, String> {
+        match kind {
+            _ if pattern.n == 0 => {
+                return Ok(ReducedSolver {
+                    pattern,
+                    factor: Factor::Dense,
+                    cg_iterations: 0,
+                })
+            }
+            SolverKind::Dense => {
+                return Ok(ReducedSolver {
+                    pattern,
+                    factor: Factor::Dense,
+                    cg_iterations: 0,
+                })
+            }
+            SolverKind::Iterative {
+                tolerance,
+                max_iterations,
+            } => {
+                return Ok(ReducedSolver {
+                    pattern,
+                    factor: Factor::Iterative {
+                        tolerance,
+                        max_iterations,
+                    },
+                    cg_iterations: 0,
+                })
+            }
+            SolverKind::Sparse => {}
         }
         let b = pattern.b;
         let n = pattern.n * b;
@@ -90,12 +137,27 @@ impl ReducedSolver {
                 source,
                 values,
             },
+            cg_iterations: 0,
         })
     }
 
     /// The block pattern.
     pub fn pattern(&self) -> &BlockPattern {
         &self.pattern
+    }
+
+    /// Conjugate-gradient iterations so far (iterative solver only).
+    pub fn cg_iterations(&self) -> usize {
+        self.cg_iterations
+    }
+
+    /// The name of the method in use: dense, sparse or iterative.
+    pub fn kind_name(&self) -> &'static str {
+        match self.factor {
+            Factor::Dense => "dense",
+            Factor::Sparse { .. } => "sparse",
+            Factor::Iterative { .. } => "iterative",
+        }
     }
 
     /// Whether the sparse factorisation is used.
@@ -105,6 +167,15 @@ impl ReducedSolver {
 
     /// Solve S x = rhs for the blocks of S (row-major 6x6, upper triangle by block columns).
     pub fn solve(&mut self, blocks: &[f64], rhs: &[f64]) -> Result<Vec<f64>, NotPositiveDefinite> {
+        if let Factor::Iterative {
+            tolerance,
+            max_iterations,
+        } = self.factor
+        {
+            let (x, iterations) = pcg(&self.pattern, blocks, rhs, tolerance, max_iterations)?;
+            self.cg_iterations += iterations;
+            return Ok(x);
+        }
         let b = self.pattern.b;
         let n = self.pattern.n * b;
         let mut x = Mat::<f64>::zeros(n, 1);
@@ -154,9 +225,137 @@ impl ReducedSolver {
                     })?;
                 llt.solve_in_place(x.as_mut());
             }
+            Factor::Iterative { .. } => {}
         }
         Ok((0..n).map(|i| x[(i, 0)]).collect())
     }
+}
+
+/// y = S x for the block upper triangle of the symmetric S.
+fn multiply(pattern: &BlockPattern, blocks: &[f64], x: &[f64], y: &mut [f64]) {
+    let b = pattern.b;
+    y.iter_mut().for_each(|v| *v = 0.0);
+    for j in 0..pattern.n {
+        for k in pattern.col_ptr[j]..pattern.col_ptr[j + 1] {
+            let i = pattern.rows[k];
+            let m = &blocks[k * b * b..(k + 1) * b * b];
+            for r in 0..b {
+                let row = &m[r * b..(r + 1) * b];
+                let mut s = 0.0;
+                for c in 0..b {
+                    s += row[c] * x[j * b + c];
+                }
+                y[i * b + r] += s;
+                if i != j {
+                    let xr = x[i * b + r];
+                    for c in 0..b {
+                        y[j * b + c] += row[c] * xr;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Lower Cholesky factor of a symmetric b x b matrix (row-major), or `None`.
+fn cholesky(m: &[f64], b: usize) -> Option<Vec<f64>> {
+    let mut l = vec![0.0; b * b];
+    for i in 0..b {
+        for j in 0..=i {
+            let mut s = m[i * b + j];
+            for k in 0..j {
+                s -= l[i * b + k] * l[j * b + k];
+            }
+            if i == j {
+                if !(s > 0.0) {
+                    return None;
+                }
+                l[i * b + i] = s.sqrt();
+            } else {
+                l[i * b + j] = s / l[j * b + j];
+            }
+        }
+    }
+    Some(l)
+}
+
+/// Solve L L^T z = r in place for one block.
+fn cholesky_solve(l: &[f64], b: usize, z: &mut [f64]) {
+    for i in 0..b {
+        let mut s = z[i];
+        for k in 0..i {
+            s -= l[i * b + k] * z[k];
+        }
+        z[i] = s / l[i * b + i];
+    }
+    for i in (0..b).rev() {
+        let mut s = z[i];
+        for k in i + 1..b {
+            s -= l[k * b + i] * z[k];
+        }
+        z[i] = s / l[i * b + i];
+    }
+}
+
+/// Conjugate gradients on S x = rhs with the Schur-Jacobi preconditioner (the inverse of each
+/// diagonal block of S); returns the solution and the iterations used.
+fn pcg(
+    pattern: &BlockPattern,
+    blocks: &[f64],
+    rhs: &[f64],
+    tolerance: f64,
+    max_iterations: usize,
+) -> Result<(Vec<f64>, usize), NotPositiveDefinite> {
+    let b = pattern.b;
+    let n = pattern.n * b;
+    let mut factors = Vec::with_capacity(pattern.n);
+    for j in 0..pattern.n {
+        let k = pattern.diagonal(j);
+        let l = cholesky(&blocks[k * b * b..(k + 1) * b * b], b)
+            .ok_or(NotPositiveDefinite { index: Some(j * b) })?;
+        factors.push(l);
+    }
+    let precondition = |r: &[f64], z: &mut [f64]| {
+        z.copy_from_slice(r);
+        for (j, l) in factors.iter().enumerate() {
+            cholesky_solve(l, b, &mut z[j * b..(j + 1) * b]);
+        }
+    };
+    let dot = |a: &[f64], c: &[f64]| a.iter().zip(c).map(|(x, y)| x * y).sum::<f64>();
+    let mut x = vec![0.0; n];
+    let mut r = rhs.to_vec();
+    let norm_rhs = dot(rhs, rhs).sqrt();
+    if norm_rhs == 0.0 {
+        return Ok((x, 0));
+    }
+    let mut z = vec![0.0; n];
+    precondition(&r, &mut z);
+    let mut p = z.clone();
+    let mut rz = dot(&r, &z);
+    let mut q = vec![0.0; n];
+    for it in 1..=max_iterations {
+        multiply(pattern, blocks, &p, &mut q);
+        let pq = dot(&p, &q);
+        if !(pq > 0.0) {
+            return Err(NotPositiveDefinite { index: None });
+        }
+        let alpha = rz / pq;
+        for i in 0..n {
+            x[i] += alpha * p[i];
+            r[i] -= alpha * q[i];
+        }
+        if dot(&r, &r).sqrt() <= tolerance * norm_rhs {
+            return Ok((x, it));
+        }
+        precondition(&r, &mut z);
+        let rz_new = dot(&r, &z);
+        let beta = rz_new / rz;
+        rz = rz_new;
+        for i in 0..n {
+            p[i] = z[i] + beta * p[i];
+        }
+    }
+    Ok((x, max_iterations))
 }
 
 #[cfg(test)]
@@ -195,11 +394,11 @@ mod tests {
     #[test]
     fn dense_and_sparse_agree() {
         let (pattern, blocks, rhs) = example();
-        let xd = ReducedSolver::new(pattern.clone(), false)
+        let xd = ReducedSolver::new(pattern.clone(), SolverKind::Dense)
             .unwrap()
             .solve(&blocks, &rhs)
             .unwrap();
-        let mut sparse = ReducedSolver::new(pattern, true).unwrap();
+        let mut sparse = ReducedSolver::new(pattern, SolverKind::Sparse).unwrap();
         let xs = sparse.solve(&blocks, &rhs).unwrap();
         let xs2 = sparse.solve(&blocks, &rhs).unwrap();
         for i in 0..18 {
@@ -209,14 +408,33 @@ mod tests {
     }
 
     #[test]
+    fn conjugate_gradients_agree_with_cholesky() {
+        let (pattern, blocks, rhs) = example();
+        let xd = ReducedSolver::new(pattern.clone(), SolverKind::Dense)
+            .unwrap()
+            .solve(&blocks, &rhs)
+            .unwrap();
+        let kind = SolverKind::Iterative {
+            tolerance: 1e-14,
+            max_iterations: 100,
+        };
+        let mut cg = ReducedSolver::new(pattern, kind).unwrap();
+        let xi = cg.solve(&blocks, &rhs).unwrap();
+        for i in 0..18 {
+            assert!((xd[i] - xi[i]).abs() < 1e-10, "{i}: {} vs {}", xd[i], xi[i]);
+        }
+        assert!(cg.cg_iterations() >= 1 && cg.cg_iterations() <= 18);
+    }
+
+    #[test]
     fn indefinite_is_reported() {
         let (pattern, mut blocks, rhs) = example();
         blocks[3 * 36] = -50.0;
-        assert!(ReducedSolver::new(pattern.clone(), false)
+        assert!(ReducedSolver::new(pattern.clone(), SolverKind::Dense)
             .unwrap()
             .solve(&blocks, &rhs)
             .is_err());
-        assert!(ReducedSolver::new(pattern, true)
+        assert!(ReducedSolver::new(pattern, SolverKind::Sparse)
             .unwrap()
             .solve(&blocks, &rhs)
             .is_err());

@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use rayon::prelude::*;
 
-use super::reduced::{BlockPattern, ReducedSolver};
+use super::reduced::{BlockPattern, ReducedSolver, SolverKind};
 use super::small::inverse_spd3;
 use crate::robust::{
     GroupInfo, GroupKind, LinearSolver, Model, ModelFailure, Options, Status, StepReport,
@@ -101,6 +101,8 @@ pub struct Timings {
     pub factorization: f64,
     /// Steps taken (including damped retries).
     pub solves: usize,
+    /// Conjugate-gradient iterations (iterative solver only).
+    pub cg_iterations: usize,
 }
 
 /// Compressed lists: items of entry i are `items[ptr[i]..ptr[i + 1]]`.
@@ -312,15 +314,24 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             col_ptr,
             rows,
         };
-        let sparse = match options.linear_solver {
-            LinearSolver::Dense => false,
-            LinearSolver::Sparse => true,
-            LinearSolver::Auto => {
-                n_free * B > 600
-                    && (pattern.rows.len() as f64) < 0.3 * (n_free * (n_free + 1) / 2) as f64
-            }
+        let iterative = SolverKind::Iterative {
+            tolerance: options.cg_tolerance,
+            max_iterations: options.cg_max_iterations,
         };
-        let solver = ReducedSolver::new(pattern, sparse)?;
+        let density = pattern.rows.len() as f64 / (n_free * (n_free + 1) / 2).max(1) as f64;
+        let kind = match options.linear_solver {
+            LinearSolver::Dense => SolverKind::Dense,
+            LinearSolver::Sparse => SolverKind::Sparse,
+            LinearSolver::Iterative => iterative,
+            // Small: dense. Large and filled in (the factor of a dense-ish pattern outgrows
+            // memory and time): iterative. Otherwise the sparse Cholesky.
+            LinearSolver::Auto if n_free * B <= 600 || density > 0.3 && n_free * B <= 3000 => {
+                SolverKind::Dense
+            }
+            LinearSolver::Auto if density > 0.05 && n_free * B > 20000 => iterative,
+            LinearSolver::Auto => SolverKind::Sparse,
+        };
+        let solver = ReducedSolver::new(pattern, kind)?;
         let length_scale = match problem.length_scale {
             Some(h) => h,
             None => viewing_distance(&problem, &projector),
@@ -367,7 +378,15 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
 
     /// Time spent so far.
     pub fn timings(&self) -> Timings {
-        self.timings
+        Timings {
+            cg_iterations: self.solver.cg_iterations(),
+            ..self.timings
+        }
+    }
+
+    /// The linear solver in use: dense, sparse or iterative.
+    pub fn linear_solver(&self) -> &'static str {
+        self.solver.kind_name()
     }
 
     /// Whether the reduced system is solved by the sparse Cholesky.
