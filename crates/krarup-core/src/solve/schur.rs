@@ -176,6 +176,8 @@ pub struct SchurModel<const B: usize, P: Projector<B>> {
     rule: StepRule,
     lambda: f64,
     timings: Timings,
+    wy_buffer: Vec<([[f64; 3]; B], [[f64; 3]; B])>,
+    block_buffer: Vec<f64>,
 }
 
 impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
@@ -358,6 +360,8 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             rule,
             lambda: 1e-4,
             timings: Timings::default(),
+            wy_buffer: Vec::new(),
+            block_buffer: Vec::new(),
         })
     }
 
@@ -536,29 +540,30 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             vdiag.push(d);
         }
         // Per slot: W = w Jc^T Jp (B x 3) and Y = W V^-1.
-        let wy: Vec<([[f64; 3]; B], [[f64; 3]; B])> = (0..self.slot_obs.len())
-            .into_par_iter()
-            .map(|s| {
-                let (e, w) = (&evals[s], slot_weight(s));
-                let mut wm = [[0.0; 3]; B];
-                for a in 0..B {
-                    for c in 0..3 {
-                        wm[a][c] = w * (e.jc[0][a] * e.jp[0][c] + e.jc[1][a] * e.jp[1][c]);
-                    }
+        // Buffers kept from step to step: allocating them anew costs page faults.
+        let mut wy = std::mem::take(&mut self.wy_buffer);
+        wy.resize(self.slot_obs.len(), ([[0.0; 3]; B], [[0.0; 3]; B]));
+        wy.par_iter_mut().enumerate().for_each(|(s, slot)| {
+            let (e, w) = (&evals[s], slot_weight(s));
+            let mut wm = [[0.0; 3]; B];
+            for a in 0..B {
+                for c in 0..3 {
+                    wm[a][c] = w * (e.jc[0][a] * e.jp[0][c] + e.jc[1][a] * e.jp[1][c]);
                 }
-                let vi = &vinv[point_of_slot(s)];
-                let mut y = [[0.0; 3]; B];
-                for a in 0..B {
-                    for c in 0..3 {
-                        y[a][c] = wm[a][0] * vi[c] + wm[a][1] * vi[3 + c] + wm[a][2] * vi[6 + c];
-                    }
+            }
+            let vi = &vinv[point_of_slot(s)];
+            let mut y = [[0.0; 3]; B];
+            for a in 0..B {
+                for c in 0..3 {
+                    y[a][c] = wm[a][0] * vi[c] + wm[a][1] * vi[3 + c] + wm[a][2] * vi[6 + c];
                 }
-                (wm, y)
-            })
-            .collect();
+            }
+            *slot = (wm, y);
+        });
         // Reduced blocks S_ij = U_ij - sum Y_a W_b^T, flat row-major B x B each.
         let n_blocks = self.solver.pattern().rows.len();
-        let mut blocks = vec![0.0; n_blocks * B * B];
+        let mut blocks = std::mem::take(&mut self.block_buffer);
+        blocks.resize(n_blocks * B * B, 0.0);
         let udiag_of_block: Vec<[f64; B]> = blocks
             .par_chunks_mut(B * B)
             .enumerate()
@@ -693,6 +698,8 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         self.timings.schur += (t1 - t0).as_secs_f64() + (t3 - t2).as_secs_f64();
         self.timings.factorization += (t2 - t1).as_secs_f64();
         self.timings.solves += 1;
+        self.wy_buffer = wy;
+        self.block_buffer = blocks;
         Ok(LinearStep { dc, dp, predicted })
     }
 }
