@@ -100,15 +100,23 @@ def main() -> int:
     peak = peak_mib()
     phases = [t["phase"] for t in result.trace]
     report = {
-        "method": args.method, "threads": args.threads, "status": result.status,
+        "method": args.method,
+        "threads": args.threads,
+        "status": result.status,
         "iterations": len(result.trace),
         "phases": {p: phases.count(p) for p in dict.fromkeys(phases)},
-        "wall_s": wall, "read_s": t_read, "peak_mib": peak, "sigma0": result.sigma0,
-        "gross_errors": int(result.gross.sum()), "timings": result.timings,
+        "wall_s": wall,
+        "read_s": t_read,
+        "peak_mib": peak,
+        "sigma0": result.sigma0,
+        "gross_errors": int(result.gross.sum()),
+        "timings": result.timings,
     }
     print(json.dumps(report, indent=1))
-    print(f"goal: within 8 GiB of memory: {'met' if peak < 8192 else 'NOT met'} "
-          f"(peak {peak / 1024:.2f} GiB)")
+    print(
+        f"goal: within 8 GiB of memory: {'met' if peak < 8192 else 'NOT met'} "
+        f"(peak {peak / 1024:.2f} GiB)"
+    )
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=1) + "\n")
     return 0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 from helpers import STANDARD_SEEDS, make_exact, small_block
+
 from krarup.simulate import simulate
 
 

@@ -8,6 +8,7 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+
 from krarup.simulate import project_points, simulate
 
 EO = ("X0", "Y0", "Z0", "omega", "phi", "kappa")

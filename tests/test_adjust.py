@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import krarup
 import numpy as np
 import pytest
 from helpers import (
@@ -19,6 +18,8 @@ from helpers import (
     truth_of,
     truth_points,
 )
+
+import krarup
 from krarup.simulate import simulate
 
 # ---------------------------------------------------------------------------

@@ -3,9 +3,10 @@
 import math
 from pathlib import Path
 
-import krarup
 import numpy as np
 import pytest
+
+import krarup
 
 DATA = Path(__file__).parent / "data"
 

@@ -9,8 +9,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-import krarup
 from helpers import planted_many_rays, rows, truth_of
+
+import krarup
 
 ITERATION = re.compile(r"^(least_squares|drastic|soft|lp)\s+(\d+)\s+\S+\s+(\d+)\s+(\d+)\s+\S+")
 DEMO = Path(krarup.__file__).parent / "examples" / "demo"

@@ -7,8 +7,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-import krarup
 import pytest
+
+import krarup
 
 
 def _lines(path: Path) -> list[str]:

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import math
 
-import krarup
 import numpy as np
 import pytest
 from helpers import (
@@ -20,6 +19,8 @@ from helpers import (
     truth_images,
     truth_of,
 )
+
+import krarup
 from krarup.simulate import simulate
 
 # ---------------------------------------------------------------------------

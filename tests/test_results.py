@@ -5,10 +5,11 @@ from __future__ import annotations
 import json
 import os
 
-import krarup
 import numpy as np
 import pytest
 from helpers import planted_many_rays, rows, truth_of, truth_points
+
+import krarup
 
 FILES = {
     "summary.json",

@@ -8,6 +8,7 @@ from collections import Counter
 import numpy as np
 import pytest
 import tomllib
+
 from krarup.simulate import (
     add_arguments,
     project_points,
