@@ -176,7 +176,7 @@ pub struct SchurModel<const B: usize, P: Projector<B>> {
     rule: StepRule,
     lambda: f64,
     timings: Timings,
-    wy_buffer: Vec<([[f64; 3]; B], [[f64; 3]; B])>,
+    wy_buffer: Vec<([[f64; B]; 3], [[f64; 3]; B])>,
     block_buffer: Vec<f64>,
 }
 
@@ -542,23 +542,24 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         // Per slot: W = w Jc^T Jp (B x 3) and Y = W V^-1.
         // Buffers kept from step to step: allocating them anew costs page faults.
         let mut wy = std::mem::take(&mut self.wy_buffer);
-        wy.resize(self.slot_obs.len(), ([[0.0; 3]; B], [[0.0; 3]; B]));
+        // Per slot: W^T (3 x B, rows contiguous for the block products) and Y = W V^-1 (B x 3).
+        wy.resize(self.slot_obs.len(), ([[0.0; B]; 3], [[0.0; 3]; B]));
         wy.par_iter_mut().enumerate().for_each(|(s, slot)| {
             let (e, w) = (&evals[s], slot_weight(s));
-            let mut wm = [[0.0; 3]; B];
-            for a in 0..B {
-                for c in 0..3 {
-                    wm[a][c] = w * (e.jc[0][a] * e.jp[0][c] + e.jc[1][a] * e.jp[1][c]);
+            let mut wt = [[0.0; B]; 3];
+            for c in 0..3 {
+                for a in 0..B {
+                    wt[c][a] = w * (e.jc[0][a] * e.jp[0][c] + e.jc[1][a] * e.jp[1][c]);
                 }
             }
             let vi = &vinv[point_of_slot(s)];
             let mut y = [[0.0; 3]; B];
             for a in 0..B {
                 for c in 0..3 {
-                    y[a][c] = wm[a][0] * vi[c] + wm[a][1] * vi[3 + c] + wm[a][2] * vi[6 + c];
+                    y[a][c] = wt[0][a] * vi[c] + wt[1][a] * vi[3 + c] + wt[2][a] * vi[6 + c];
                 }
             }
-            *slot = (wm, y);
+            *slot = (wt, y);
         });
         // Reduced blocks S_ij = U_ij - sum Y_a W_b^T, flat row-major B x B each.
         let n_blocks = self.solver.pattern().rows.len();
@@ -575,11 +576,12 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                     let (a, b) = self.pair_slots[p as usize];
                     let (a, b) = (a as usize, b as usize);
                     let ya = &wy[a].1;
-                    let wb = &wy[b].0;
+                    let [w0, w1, w2] = &wy[b].0;
                     for r in 0..B {
-                        let y = ya[r];
+                        let [y0, y1, y2] = ya[r];
+                        let row = &mut acc[r];
                         for c in 0..B {
-                            acc[r][c] -= y[0] * wb[c][0] + y[1] * wb[c][1] + y[2] * wb[c][2];
+                            row[c] -= y0 * w0[c] + y1 * w1[c] + y2 * w2[c];
                         }
                     }
                     if a == b {
@@ -666,7 +668,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                     let d = &dc[image];
                     let w = &wy[s].0;
                     for (c, rc) in r.iter_mut().enumerate() {
-                        *rc -= (0..B).map(|a| w[a][c] * d[a]).sum::<f64>();
+                        *rc -= (0..B).map(|a| w[c][a] * d[a]).sum::<f64>();
                     }
                 }
                 let vi = &vinv[i];
