@@ -38,6 +38,9 @@ started with ``multiprocessing``'s spawn method, and measures:
 The final cost of every peer is recomputed here with the BAL model in numpy on ALL
 observations. Ceres's own objective differs: COLMAP's cost gives a zero residual to a point
 behind the camera (31 observations of Ladybug 49 at the start), and the BAL residual does not.
+So on Ladybug Ceres minimises the cost of the observations in front (13308.5 at its end) while
+the 31 behind the camera drift to 436.2, and its all-observation cost, 13744.7, is about 3 %
+above the least-squares minimum that a solver of the full BAL objective approaches.
 krarup's cost is checked the same way: its adjusted cameras and points, written by
 ``result.export``, are put through this program's BAL model ("check" in the notes: the relative
 difference to ``result.cost`` and ``result.cost_kept``). As a check of the model mapping, each
