@@ -27,6 +27,7 @@ from krarup._krarup import (
 )
 from krarup._krarup import adjust as _adjust
 from krarup._krarup import read_bal as _read_bal
+from krarup._krarup import read_colmap as _read_colmap
 from krarup._krarup import read_project as _read_project
 
 __all__ = [
@@ -42,14 +43,34 @@ __all__ = [
     "adjust",
     "default_options",
     "read_bal",
+    "read_colmap",
     "read_project",
 ]
 
 
+_COLMAP_FILES = {
+    f"{stem}.{ext}" for stem in ("cameras", "images", "points3D") for ext in ("bin", "txt")
+}
+
+
+def _is_colmap_folder(path: Path) -> bool:
+    return (
+        path.is_dir()
+        and not (path / "project.toml").exists()
+        and ((path / "cameras.bin").is_file() or (path / "cameras.txt").is_file())
+    )
+
+
 def read_project(path: str | Path) -> Project:
     """Read the input at `path`, detected from the path: a folder holding project.toml or a
-    `.toml` file is a photogrammetric project; any other file (`.txt`, `.bz2`) a BAL problem."""
+    `.toml` file is a photogrammetric project; a folder holding `cameras.bin` or `cameras.txt`
+    (such as COLMAP's `sparse/0`), or one of a COLMAP model's files, a COLMAP model; any other
+    file (`.txt`, `.bz2`) a BAL problem."""
     path = Path(path)
+    if _is_colmap_folder(path):
+        return read_colmap(path)
+    if path.is_file() and path.name in _COLMAP_FILES and _is_colmap_folder(path.parent):
+        return read_colmap(path.parent)
     if path.is_file() and path.suffix != ".toml":
         return read_bal(path)
     return _read_project(path)
@@ -58,6 +79,13 @@ def read_project(path: str | Path) -> Project:
 def read_bal(path: str | Path) -> Project:
     """Read a BAL problem ("Bundle Adjustment in the Large"), plain text or bzip2."""
     return _read_bal(Path(path))
+
+
+def read_colmap(path: str | Path) -> Project:
+    """Read a COLMAP sparse model: a folder holding cameras, images and points3D, binary
+    (`.bin`, read first when all three are there) or text (`.txt`). The intrinsics are held
+    fixed in the adjustment; the poses and points are adjusted."""
+    return _read_colmap(Path(path))
 
 
 def _option_text(value: Any) -> str:

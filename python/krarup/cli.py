@@ -94,6 +94,7 @@ def cmd_adjust(args) -> int:
         _settings(args.set),
         args.threads,
         args.quiet,
+        Path(args.export) if args.export else None,
     )
     return code
 
@@ -121,7 +122,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("adjust", help="adjust a project and write the results folder")
     p.add_argument(
-        "project", help="a folder holding project.toml, the file itself, or a BAL file (.txt, .bz2)"
+        "project",
+        help="a folder holding project.toml, the file itself, a BAL file (.txt, .bz2), or a "
+        "COLMAP model folder (sparse/0: cameras, images, points3D as .bin or .txt)",
     )
     p.add_argument("--out", required=True, help="results folder")
     p.add_argument("--method", help="danish | least_squares | lp")
@@ -134,7 +137,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--threads", type=int, help="worker threads (default: all cores)")
     p.add_argument("--quiet", action="store_true", help="no per-iteration lines")
-    p.add_argument("--export", help="also write the adjusted model in its own format (BAL)")
+    p.add_argument(
+        "--export",
+        help="also write the adjusted model in its own format (BAL: a file; COLMAP: a folder, "
+        "text or binary as read)",
+    )
     p.set_defaults(func=cmd_adjust)
 
     p = sub.add_parser("simulate", help="write a synthetic aerial block with planted errors")

@@ -1,5 +1,5 @@
 //! Adjust a BAL file from the command line, for profiling the core without Python:
-//! `cargo run --release --example adjust_bal -- FILE [method] [threads]`.
+//! `cargo run --release --example adjust_bal -- FILE [method] [threads] [name=value ...]`.
 
 use std::path::PathBuf;
 
@@ -14,6 +14,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let bal = krarup_core::read_bal(&path)?;
     let mut options = krarup_core::io::bal_options();
     options.set("method", &method)?;
+    for pair in args {
+        let (name, value) = pair.split_once('=').ok_or("settings are name=value")?;
+        options.set(name, value)?;
+    }
+    options.validate()?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()?;

@@ -7,10 +7,13 @@ pub mod problem;
 pub mod robust;
 pub mod solve;
 
-pub use io::{read_bal, read_project, write_results, BalProblem, InputError, Project};
+pub use io::{
+    read_bal, read_colmap, read_project, write_results, BalProblem, ColmapModel, InputError,
+    Project,
+};
 pub use problem::{Block, BlockError};
 pub use robust::{Adjustment, Method, Options, Status, TraceEntry};
-pub use solve::{adjust, adjust_bal, Outcome, Scene};
+pub use solve::{adjust, adjust_bal, adjust_colmap, Outcome, Scene};
 
 /// Every failure of the core, for the bindings to convert in one place.
 #[derive(Debug, thiserror::Error)]

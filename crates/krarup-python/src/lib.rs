@@ -11,13 +11,14 @@ use pyo3::types::{PyDict, PyList};
 use krarup_core::io::ResultsContext;
 use krarup_core::{Error, Options};
 
-/// What was read: a photogrammetric project or a BAL problem.
+/// What was read: a photogrammetric project, a BAL problem or a COLMAP model.
 enum Input {
     Project(krarup_core::Project),
     Bal(krarup_core::BalProblem, Options),
+    Colmap(krarup_core::ColmapModel, Options),
 }
 
-/// A project (or BAL problem) read from disk.
+/// A project (or BAL problem, or COLMAP model) read from disk.
 #[pyclass(module = "krarup._krarup", name = "Project", frozen)]
 struct PyProject {
     inner: Input,
@@ -27,26 +28,28 @@ impl PyProject {
     fn project(&self) -> Option<&krarup_core::Project> {
         match &self.inner {
             Input::Project(p) => Some(p),
-            Input::Bal(..) => None,
+            Input::Bal(..) | Input::Colmap(..) => None,
         }
     }
     fn project_options(&self) -> &Options {
         match &self.inner {
             Input::Project(p) => &p.options,
-            Input::Bal(_, o) => o,
+            Input::Bal(_, o) | Input::Colmap(_, o) => o,
         }
     }
     fn inputs(&self) -> Vec<PathBuf> {
         match &self.inner {
             Input::Project(p) => p.inputs.clone(),
             Input::Bal(b, _) => vec![b.path.clone()],
+            Input::Colmap(m, _) => m.files(),
         }
     }
 }
 
 #[pymethods]
 impl PyProject {
-    /// Free-text name of the project (BAL: the file name).
+    /// Free-text name of the project (BAL: the file name; COLMAP: the folder's name, with its
+    /// parent's when it is a number, as in `sparse/0`).
     #[getter]
     fn name(&self) -> String {
         match &self.inner {
@@ -56,22 +59,25 @@ impl PyProject {
                 .file_name()
                 .map(|n| n.to_string_lossy().into_owned())
                 .unwrap_or_default(),
+            Input::Colmap(m, _) => colmap_name(&m.folder),
         }
     }
-    /// The file that was read (project.toml or the BAL file).
+    /// The file that was read (project.toml or the BAL file; COLMAP: the model's folder).
     #[getter]
     fn path(&self) -> String {
         match &self.inner {
             Input::Project(p) => p.path.display().to_string(),
             Input::Bal(b, _) => b.path.display().to_string(),
+            Input::Colmap(m, _) => m.folder.display().to_string(),
         }
     }
-    /// `project` or `bal`.
+    /// `project`, `bal` or `colmap`.
     #[getter]
     fn format(&self) -> &'static str {
         match &self.inner {
             Input::Project(_) => "project",
             Input::Bal(..) => "bal",
+            Input::Colmap(..) => "colmap",
         }
     }
     /// Image unit.
@@ -113,6 +119,14 @@ impl PyProject {
                 d.set_item("control", 0)?;
                 d.set_item("check", 0)?;
             }
+            Input::Colmap(m, _) => {
+                d.set_item("images", m.images.len())?;
+                d.set_item("points", m.points.len())?;
+                d.set_item("image_observations", m.observations().len())?;
+                d.set_item("control", 0)?;
+                d.set_item("check", 0)?;
+                d.set_item("cameras", m.cameras.len())?;
+            }
         }
         Ok(d)
     }
@@ -123,6 +137,27 @@ impl PyProject {
     }
     fn __repr__(&self) -> String {
         format!("Project({:?}, {})", self.name(), self.format())
+    }
+}
+
+/// `0` of `sparse/0` says little: name the model `sparse/0`.
+fn colmap_name(folder: &std::path::Path) -> String {
+    let name = |p: &std::path::Path| {
+        p.file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default()
+    };
+    let own = name(folder);
+    match folder.parent() {
+        Some(parent) if !own.is_empty() && own.chars().all(|c| c.is_ascii_digit()) => {
+            let up = name(parent);
+            if up.is_empty() {
+                own
+            } else {
+                format!("{up}/{own}")
+            }
+        }
+        _ => own,
     }
 }
 
@@ -259,7 +294,8 @@ impl PyResult_ {
     }
     /// Adjusted image parameters: dict with `image` (names), `columns` (parameter names) and
     /// `orientation` (n, columns): X0, Y0, Z0 and omega, phi, kappa in the project's angle unit
-    /// for projects; the nine BAL camera parameters for BAL problems.
+    /// for projects; the nine BAL camera parameters for BAL problems; qw, qx, qy, qz, tx, ty, tz
+    /// (as in images.txt) for COLMAP models.
     #[getter]
     fn images<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let rows = self.outcome.image_rows(self.angle_to_radians);
@@ -311,11 +347,16 @@ impl PyResult_ {
     fn cost_kept(&self) -> f64 {
         self.outcome.image_cost(true)
     }
-    /// Write the adjusted input back in its own format (BAL: a BAL text file).
+    /// Write the adjusted input back in its own format (BAL: a BAL text file; COLMAP: the three
+    /// files of the model, text or binary as read, into the folder `path`).
     fn export(&self, py: Python<'_>, path: PathBuf) -> PyResult<()> {
         match &self.outcome.scene {
             krarup_core::Scene::Bal(b) => py
                 .detach(|| krarup_core::io::write_bal(&path, b))
+                .map_err(|m| errors::to_py(Error::Output(m))),
+            krarup_core::Scene::Colmap(m) => py
+                .detach(|| krarup_core::io::write_colmap(&path, m, m.format))
+                .map(|_| ())
                 .map_err(|m| errors::to_py(Error::Output(m))),
             krarup_core::Scene::Block(_) => Err(errors::OutputError::new_err(
                 "export writes BAL and COLMAP models; a project's adjusted values are in the results folder",
@@ -402,6 +443,18 @@ fn read_bal(py: Python<'_>, path: PathBuf) -> PyResult<PyProject> {
     })
 }
 
+/// Read a COLMAP sparse model: a folder holding cameras, images and points3D (`.bin` or
+/// `.txt`).
+#[pyfunction]
+fn read_colmap(py: Python<'_>, path: PathBuf) -> PyResult<PyProject> {
+    let model = py
+        .detach(|| krarup_core::read_colmap(&path))
+        .map_err(|e| errors::to_py(Error::Input(e)))?;
+    Ok(PyProject {
+        inner: Input::Colmap(model, krarup_core::io::colmap_options()),
+    })
+}
+
 /// The default options, as a dict.
 #[pyfunction]
 fn default_options(py: Python<'_>) -> PyResult<Bound<'_, PyAny>> {
@@ -442,9 +495,14 @@ fn adjust(
                 }
             };
             match &project.inner {
-                Input::Project(p) => krarup_core::adjust(p.block.clone(), &options, &mut observer),
+                Input::Project(p) => krarup_core::adjust(p.block.clone(), &options, &mut observer)
+                    .map_err(Error::Block),
                 Input::Bal(b, _) => {
                     krarup_core::adjust_bal(b.clone(), &options, 1.0, &mut observer)
+                        .map_err(Error::Block)
+                }
+                Input::Colmap(m, _) => {
+                    krarup_core::adjust_colmap(m.clone(), &options, 1.0, &mut observer)
                 }
             }
         })
@@ -452,13 +510,16 @@ fn adjust(
     if let Some(e) = callback_error {
         return Err(e);
     }
-    let outcome = outcome.map_err(|e| errors::to_py(Error::Block(e)))?;
+    let outcome = outcome.map_err(errors::to_py)?;
     let mut extra = serde_json::Map::new();
     extra.insert("project".into(), serde_json::json!(project.name()));
     extra.insert("format".into(), serde_json::json!(project.format()));
     extra.insert("image_unit".into(), serde_json::json!(project.image_unit()));
     extra.insert("angle_unit".into(), serde_json::json!(project.angle_unit()));
     extra.insert("warnings".into(), serde_json::json!(project.warnings()));
+    if let Input::Colmap(m, _) = &project.inner {
+        extra.insert("colmap_format".into(), serde_json::json!(m.format.name()));
+    }
     let angle_to_radians = project
         .project()
         .map(|p| p.angle_unit.to_radians())
@@ -486,6 +547,7 @@ fn _krarup(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyResult_>()?;
     m.add_function(wrap_pyfunction!(read_project, m)?)?;
     m.add_function(wrap_pyfunction!(read_bal, m)?)?;
+    m.add_function(wrap_pyfunction!(read_colmap, m)?)?;
     m.add_function(wrap_pyfunction!(adjust, m)?)?;
     m.add_function(wrap_pyfunction!(default_options, m)?)?;
     m.add("OPTION_NAMES", Options::NAMES.to_vec())?;

@@ -1,10 +1,14 @@
 //! Rotations and camera models with analytic Jacobians.
 
 mod bal;
+mod colmap;
 mod frame;
 mod rotation;
 
 pub use bal::{angle_axis_matrix, bal_centre, bal_project, bal_project_with_jacobians, BalParams};
-
+pub use colmap::{
+    angle_axis_to_quaternion, quaternion_matrix, quaternion_to_angle_axis,
+    rotate_angle_axis_with_jacobian, CameraModel, Intrinsics, MAX_INTRINSICS,
+};
 pub use frame::{FrameCamera, Projection};
 pub use rotation::{opk_matrix, opk_matrix_derivatives, Mat3};

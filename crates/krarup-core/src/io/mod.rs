@@ -1,11 +1,17 @@
-//! Readers and writers: the photogrammetric project format and the results folder (FORMAT.md).
+//! Readers and writers: the photogrammetric project format, BAL files, COLMAP models and the
+//! results folder (FORMAT.md).
 
 mod bal;
+mod colmap;
 mod project;
 mod results;
 mod table;
 
 pub use bal::{bal_options, bal_text, read_bal, write_bal, BalProblem};
+pub use colmap::{
+    colmap_binary, colmap_options, colmap_text, read_colmap, write_colmap, ColmapCamera,
+    ColmapFormat, ColmapImage, ColmapModel, ColmapObservation, ColmapPoint2D, ColmapPoint3D,
+};
 pub use project::{read_project, AngleUnit, Project};
 pub use results::{write_results, ResultsContext};
 pub use table::InputError;

@@ -221,9 +221,9 @@ pub fn write_results(
 }
 
 /// Write every file to a temporary name, then rename them all into place.
-pub(crate) fn write_all(
+pub(crate) fn write_all<C: AsRef<[u8]>>(
     dir: &Path,
-    files: &[(&str, String)],
+    files: &[(&str, C)],
     inputs: &[PathBuf],
 ) -> Result<Vec<PathBuf>, String> {
     std::fs::create_dir_all(dir)

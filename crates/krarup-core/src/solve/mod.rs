@@ -1,11 +1,13 @@
 //! Evaluation, Schur complement, linear solvers and the Gauss-Newton / Levenberg-Marquardt step.
 
 mod bundle;
+mod colmap;
 mod reduced;
 mod schur;
 mod small;
 
 pub use bundle::{bundle_model, write_back, BundleModel, FrameProjector};
+pub use colmap::{adjust_colmap, ColmapProjector};
 pub use reduced::{BlockPattern, ReducedSolver};
 pub use schur::{
     Observation, PointControl, Projector, SchurModel, SchurProblem, StepRule, Timings,

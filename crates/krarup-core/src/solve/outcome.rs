@@ -2,7 +2,7 @@
 //! scene, and the tables the results folder and the bindings read.
 
 use super::schur::{Projector, SchurModel, Timings};
-use crate::io::BalProblem;
+use crate::io::{BalProblem, ColmapModel};
 use crate::problem::Block;
 use crate::robust::{Adjustment, GroupKind, Model, Options};
 
@@ -13,6 +13,8 @@ pub enum Scene {
     Block(Block),
     /// A BAL problem.
     Bal(BalProblem),
+    /// A COLMAP sparse model.
+    Colmap(ColmapModel),
 }
 
 /// The result of an adjustment: the schedule's outcome and the adjusted scene.
@@ -71,7 +73,7 @@ impl Outcome {
     pub fn block(&self) -> Option<&Block> {
         match &self.scene {
             Scene::Block(b) => Some(b),
-            Scene::Bal(_) => None,
+            Scene::Bal(_) | Scene::Colmap(_) => None,
         }
     }
 
@@ -79,6 +81,7 @@ impl Outcome {
         match &self.scene {
             Scene::Block(b) => b.observations.len(),
             Scene::Bal(p) => p.observations.len(),
+            Scene::Colmap(m) => m.observations().len(),
         }
     }
 
@@ -112,6 +115,15 @@ impl Outcome {
                     labels.push((GroupKind::Image, c.to_string(), pt.to_string()));
                 }
             }
+            Scene::Colmap(m) => {
+                for o in m.observations() {
+                    labels.push((
+                        GroupKind::Image,
+                        m.images[o.image as usize].name.clone(),
+                        m.points[o.point as usize].id.to_string(),
+                    ));
+                }
+            }
         }
         labels
     }
@@ -121,10 +133,12 @@ impl Outcome {
         match &self.scene {
             Scene::Block(_) => &["X0", "Y0", "Z0", "omega", "phi", "kappa"],
             Scene::Bal(_) => &["w1", "w2", "w3", "t1", "t2", "t3", "f", "k1", "k2"],
+            Scene::Colmap(_) => &["qw", "qx", "qy", "qz", "tx", "ty", "tz"],
         }
     }
 
-    /// The adjusted image parameters; angles of blocks divided by `angle_to_radians`.
+    /// The adjusted image parameters; angles of blocks divided by `angle_to_radians`; for
+    /// COLMAP models the pose as in images.txt (qw, qx, qy, qz, tx, ty, tz).
     pub fn image_rows(&self, angle_to_radians: f64) -> Vec<ImageRow> {
         match &self.scene {
             Scene::Block(b) => b
@@ -145,6 +159,15 @@ impl Outcome {
                 .enumerate()
                 .map(|(i, c)| (i.to_string(), c.to_vec()))
                 .collect(),
+            Scene::Colmap(m) => m
+                .images
+                .iter()
+                .map(|im| {
+                    let mut v = im.qvec.to_vec();
+                    v.extend_from_slice(&im.tvec);
+                    (im.name.clone(), v)
+                })
+                .collect(),
         }
     }
 
@@ -158,6 +181,7 @@ impl Outcome {
                 .enumerate()
                 .map(|(i, x)| (i.to_string(), *x))
                 .collect(),
+            Scene::Colmap(m) => m.points.iter().map(|p| (p.id.to_string(), p.xyz)).collect(),
         };
         coords
             .into_iter()
