@@ -2,50 +2,10 @@
 //! focal length f and radial distortion k1, k2. P = R X + t, p = -P.xy / P.z,
 //! pixel = f (1 + k1 |p|^2 + k2 |p|^4) p.
 
+use super::rotation::{angle_axis_matrix, rotate_angle_axis_with_jacobian};
+
 /// Parameters of one BAL camera: [w1, w2, w3, t1, t2, t3, f, k1, k2].
 pub type BalParams = [f64; 9];
-
-fn skew(v: &[f64; 3]) -> [[f64; 3]; 3] {
-    [[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]]
-}
-
-fn mat_mul(a: &[[f64; 3]; 3], b: &[[f64; 3]; 3]) -> [[f64; 3]; 3] {
-    std::array::from_fn(|i| std::array::from_fn(|j| (0..3).map(|k| a[i][k] * b[k][j]).sum()))
-}
-
-/// The rotation matrix of an angle-axis vector (Rodrigues' formula).
-pub fn angle_axis_matrix(w: &[f64; 3]) -> [[f64; 3]; 3] {
-    let theta2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2];
-    let k = skew(w);
-    let k2 = mat_mul(&k, &k);
-    let (a, b) = if theta2 > 1e-16 {
-        let theta = theta2.sqrt();
-        (theta.sin() / theta, (1.0 - theta.cos()) / theta2)
-    } else {
-        (1.0 - theta2 / 6.0, 0.5 - theta2 / 24.0)
-    };
-    std::array::from_fn(|i| {
-        std::array::from_fn(|j| if i == j { 1.0 } else { 0.0 } + a * k[i][j] + b * k2[i][j])
-    })
-}
-
-/// d(R(w) v)/dw (Gallego and Yezzi, 2015): -R [v]x (w w^T + (R^T - I) [w]x) / |w|^2.
-fn rotated_point_derivative(r: &[[f64; 3]; 3], w: &[f64; 3], v: &[f64; 3]) -> [[f64; 3]; 3] {
-    let theta2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2];
-    let sv = skew(v);
-    if theta2 < 1e-16 {
-        return std::array::from_fn(|i| std::array::from_fn(|j| -sv[i][j]));
-    }
-    let sw = skew(w);
-    let rt_minus_i: [[f64; 3]; 3] =
-        std::array::from_fn(|i| std::array::from_fn(|j| r[j][i] - if i == j { 1.0 } else { 0.0 }));
-    let m = mat_mul(&rt_minus_i, &sw);
-    let inner: [[f64; 3]; 3] =
-        std::array::from_fn(|i| std::array::from_fn(|j| (w[i] * w[j] + m[i][j]) / theta2));
-    let rsv = mat_mul(r, &sv);
-    let out = mat_mul(&rsv, &inner);
-    std::array::from_fn(|i| std::array::from_fn(|j| -out[i][j]))
-}
 
 /// Pixel coordinates of `point` seen by the camera `c`.
 pub fn bal_project(c: &BalParams, point: &[f64; 3]) -> [f64; 2] {
@@ -87,7 +47,7 @@ pub fn bal_project_with_jacobians(
     let dxy_dp: [[f64; 3]; 2] = std::array::from_fn(|i| {
         std::array::from_fn(|j| dxy_dq[i][0] * dq_dp[0][j] + dxy_dq[i][1] * dq_dp[1][j])
     });
-    let dp_dw = rotated_point_derivative(&r, &w, point);
+    let (_, _, dp_dw) = rotate_angle_axis_with_jacobian(&w, point);
     let mut jc = [[0.0; 9]; 2];
     let mut jp = [[0.0; 3]; 2];
     for i in 0..2 {

@@ -5,10 +5,12 @@ mod colmap;
 mod frame;
 mod rotation;
 
-pub use bal::{angle_axis_matrix, bal_centre, bal_project, bal_project_with_jacobians, BalParams};
+pub use bal::{bal_centre, bal_project, bal_project_with_jacobians, BalParams};
 pub use colmap::{
-    angle_axis_to_quaternion, quaternion_matrix, quaternion_to_angle_axis,
-    rotate_angle_axis_with_jacobian, CameraModel, Intrinsics, MAX_INTRINSICS,
+    angle_axis_to_quaternion, quaternion_matrix, quaternion_to_angle_axis, CameraModel, Intrinsics,
+    MAX_INTRINSICS,
 };
 pub use frame::{FrameCamera, Projection};
-pub use rotation::{opk_matrix, opk_matrix_derivatives, Mat3};
+pub use rotation::{
+    angle_axis_matrix, opk_matrix, opk_matrix_derivatives, rotate_angle_axis_with_jacobian, Mat3,
+};

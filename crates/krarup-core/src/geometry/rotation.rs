@@ -42,6 +42,54 @@ pub fn opk_matrix_derivatives(omega: f64, phi: f64, kappa: f64) -> (Mat3, [Mat3;
     (r, [d_omega, d_phi, d_kappa])
 }
 
+// Angle-axis rotations (BAL, COLMAP poses).
+
+fn skew(v: &[f64; 3]) -> Mat3 {
+    [[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]]
+}
+
+fn mat_mul3(a: &Mat3, b: &Mat3) -> Mat3 {
+    std::array::from_fn(|i| std::array::from_fn(|j| (0..3).map(|k| a[i][k] * b[k][j]).sum()))
+}
+
+/// The rotation matrix of an angle-axis vector (Rodrigues' formula).
+pub fn angle_axis_matrix(w: &[f64; 3]) -> [[f64; 3]; 3] {
+    let theta2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2];
+    let k = skew(w);
+    let k2 = mat_mul3(&k, &k);
+    let (a, b) = if theta2 > 1e-16 {
+        let theta = theta2.sqrt();
+        (theta.sin() / theta, (1.0 - theta.cos()) / theta2)
+    } else {
+        (1.0 - theta2 / 6.0, 0.5 - theta2 / 24.0)
+    };
+    std::array::from_fn(|i| {
+        std::array::from_fn(|j| if i == j { 1.0 } else { 0.0 } + a * k[i][j] + b * k2[i][j])
+    })
+}
+
+/// R(w) x for an angle-axis `w`, with R and d(R(w) x)/dw (Gallego and Yezzi, 2015:
+/// -R [x]x (w w^T + (R^T - I) [w]x) / |w|^2).
+pub fn rotate_angle_axis_with_jacobian(w: &[f64; 3], x: &[f64; 3]) -> ([f64; 3], Mat3, Mat3) {
+    let r = angle_axis_matrix(w);
+    let rx: [f64; 3] = std::array::from_fn(|i| r[i][0] * x[0] + r[i][1] * x[1] + r[i][2] * x[2]);
+    let theta2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2];
+    let sx = skew(x);
+    if theta2 < 1e-16 {
+        let d = std::array::from_fn(|i| std::array::from_fn(|j| -sx[i][j]));
+        return (rx, r, d);
+    }
+    let sw = skew(w);
+    let rt_minus_i: Mat3 =
+        std::array::from_fn(|i| std::array::from_fn(|j| r[j][i] - if i == j { 1.0 } else { 0.0 }));
+    let m = mat_mul3(&rt_minus_i, &sw);
+    let inner: Mat3 =
+        std::array::from_fn(|i| std::array::from_fn(|j| (w[i] * w[j] + m[i][j]) / theta2));
+    let out = mat_mul3(&mat_mul3(&r, &sx), &inner);
+    let d = std::array::from_fn(|i| std::array::from_fn(|j| -out[i][j]));
+    (rx, r, d)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -1156,16 +1156,10 @@ pub fn write_colmap(
     super::results::write_all(dir, &files, &model.files())
 }
 
-/// The options a COLMAP model starts from: as [`super::bal_options`] (the least-squares phase
-/// run to convergence, up to 100 damped iterations, before any weight is reduced; a relative
-/// decrease of the cost below 1e-6 also counts as converged).
+/// The options a COLMAP model starts from: those of structure-from-motion data with poor
+/// starting values, as for BAL ([`super::bal_options`]).
 pub fn colmap_options() -> Options {
-    Options {
-        ls_iterations: 100,
-        ls_max_iterations: 100,
-        function_tolerance: 1e-6,
-        ..Options::default()
-    }
+    super::bal_options()
 }
 
 #[cfg(test)]
