@@ -241,10 +241,22 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 .enumerate()
                 .map(|(k, o)| (o.point as usize, k as u32)),
         );
-        let slot_obs = by_point.items.clone();
-        let point_slots: Vec<(usize, usize)> = (0..n_points)
-            .map(|i| (by_point.ptr[i], by_point.ptr[i + 1]))
-            .collect();
+        // Slots hold each point's observations together, the points ordered by the first image
+        // that sees them: the Schur blocks of one image pair then read nearby memory.
+        let mut first_image = vec![u32::MAX; n_points];
+        for o in &problem.observations {
+            first_image[o.point as usize] = first_image[o.point as usize].min(o.image);
+        }
+        let mut order: Vec<u32> = (0..n_points as u32).collect();
+        order.sort_by_key(|&i| (first_image[i as usize], i));
+        let mut slot_obs = Vec::with_capacity(problem.observations.len());
+        let mut point_slots = vec![(0usize, 0usize); n_points];
+        for &i in &order {
+            let start = slot_obs.len();
+            slot_obs.extend_from_slice(by_point.get(i as usize));
+            point_slots[i as usize] = (start, slot_obs.len());
+        }
+        drop(by_point);
         let image_of_slot = |s: usize| problem.observations[slot_obs[s] as usize].image as usize;
         let image_slots = Lists::build(
             n_free,
