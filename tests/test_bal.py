@@ -111,3 +111,12 @@ def test_bad_bal_names_the_line(tmp_path):
         krarup.read_project(bad)
     assert info.value.line == 3 and info.value.field == "point_index"
     assert "bad.txt" in str(info.value)
+
+
+def test_runs_are_identical(tmp_path):
+    path, _ = synthetic(tmp_path, seed=2, outliers=[(11, 30.0)])
+    runs = [krarup.adjust(path, method="danish", threads=2) for _ in range(3)]
+    for other in runs[1:]:
+        assert other.cost == runs[0].cost
+        assert np.array_equal(other.p, runs[0].p)
+        assert np.array_equal(other.points["xyz"], runs[0].points["xyz"])

@@ -458,11 +458,20 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
 
     fn weighted_ss(&self, weights: &[f64], v: &[f64]) -> f64 {
         let n_obs = self.problem.observations.len();
-        let images: f64 = weights[..n_obs]
-            .par_iter()
-            .zip(v[..2 * n_obs].par_chunks(2))
-            .map(|(w, c)| w * (c[0] * c[0] + c[1] * c[1]))
-            .sum();
+        // Partial sums over fixed chunks, added in order: the total does not depend on how
+        // rayon splits the work, so accepted steps and results are identical run to run.
+        const CHUNK: usize = 4096;
+        let partial: Vec<f64> = weights[..n_obs]
+            .par_chunks(CHUNK)
+            .zip(v[..2 * n_obs].par_chunks(2 * CHUNK))
+            .map(|(w, c)| {
+                w.iter()
+                    .zip(c.chunks_exact(2))
+                    .map(|(w, c)| w * (c[0] * c[0] + c[1] * c[1]))
+                    .sum::<f64>()
+            })
+            .collect();
+        let images: f64 = partial.iter().sum();
         let control: f64 = self
             .problem
             .control
@@ -859,7 +868,7 @@ impl<const B: usize, P: Projector<B>> Model for SchurModel<B, P> {
                 };
                 return Ok(StepReport {
                     max_correction,
-                    damped: attempt > 0 || lambda > 0.0,
+                    damped: attempt > 0,
                     relative_decrease,
                 });
             }
