@@ -28,9 +28,12 @@ def _settings(pairs: list[str]) -> dict[str, str]:
 def _progress_printer(quiet: bool):
     if quiet:
         return None
-    print(f"{'phase':<14}{'iter':>5}{'sigma0':>14}{'reduced':>9}{'rejected':>9}{'max corr.':>12}")
+    columns = f"{'phase':<14}{'iter':>5}{'sigma0':>14}{'reduced':>9}{'rejected':>9}"
+    header = [columns + f"{'max corr.':>12}"]
 
     def show(t: dict) -> None:
+        if header:  # printed with the first iteration, not before an input error
+            print(header.pop())
         damped = "  (damped)" if t["damped"] else ""
         print(
             f"{t['phase']:<14}{t['iteration']:>5}{t['sigma0']:>14.6g}{t['reduced']:>9}"
@@ -64,6 +67,11 @@ def _summary(result: krarup.Result, out: Path | None, limit: int = 20) -> None:
 
 def _run_adjust(project_path, out, method, settings, threads, quiet, export=None):
     project = krarup.read_project(project_path)
+    if export is not None and project.format == "project":
+        raise krarup.OptionsError(
+            "--export writes BAL and COLMAP models; a project's adjusted values are the "
+            "results folder"
+        )
     for w in project.warnings:
         print(f"warning: {w}", file=sys.stderr)
     result = krarup.adjust(
@@ -167,6 +175,9 @@ def main(argv: list[str] | None = None) -> int:
     except krarup.OutputError as e:
         print(f"krarup: error: {e}", file=sys.stderr)
         return EXIT_FAILED
+    except BrokenPipeError:  # `krarup ... | head`: the reader left; the results are written
+        sys.stderr.close()
+        return EXIT_OK
 
 
 if __name__ == "__main__":
