@@ -592,37 +592,44 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             .map(|(k, s)| {
                 // Accumulate in fixed-size arrays: no bounds checks, so the loops vectorise.
                 let mut acc = [[0.0; B]; B];
-                let mut u = [[0.0; B]; B];
-                for &p in self.block_pairs.get(k) {
-                    let (a, b) = self.pair_slots[p as usize];
-                    let (a, b) = (a as usize, b as usize);
-                    let ya = &wy[a].1;
-                    let [w0, w1, w2] = &wy[b].0;
-                    for r in 0..B {
-                        let [y0, y1, y2] = ya[r];
-                        let row = &mut acc[r];
-                        for c in 0..B {
-                            row[c] -= y0 * w0[c] + y1 * w1[c] + y2 * w2[c];
-                        }
-                    }
-                    if a == b {
+                let mut diag = [0.0; B];
+                if self.diagonal_block[k] {
+                    // Only (a, a) pairs meet here (one observation per point and image), and
+                    // U - Y W^T is symmetric: the upper triangle, mirrored below.
+                    for &p in self.block_pairs.get(k) {
+                        let a = self.pair_slots[p as usize].0 as usize;
                         let (e, w) = (&evals[a], slot_weight(a));
                         let (j0, j1) = (&e.jc[0], &e.jc[1]);
+                        let ya = &wy[a].1;
+                        let [w0, w1, w2] = &wy[a].0;
                         for r in 0..B {
+                            let [y0, y1, y2] = ya[r];
                             let (x0, x1) = (w * j0[r], w * j1[r]);
-                            for c in 0..B {
-                                u[r][c] += x0 * j0[c] + x1 * j1[c];
+                            diag[r] += x0 * j0[r] + x1 * j1[r];
+                            let row = &mut acc[r];
+                            for c in r..B {
+                                row[c] += x0 * j0[c] + x1 * j1[c]
+                                    - (y0 * w0[c] + y1 * w1[c] + y2 * w2[c]);
                             }
                         }
                     }
-                }
-                let mut diag = [0.0; B];
-                if self.diagonal_block[k] {
                     for r in 0..B {
-                        diag[r] = u[r][r];
-                        u[r][r] *= 1.0 + lambda;
-                        for c in 0..B {
-                            acc[r][c] += u[r][c];
+                        acc[r][r] += lambda * diag[r];
+                        for c in 0..r {
+                            acc[r][c] = acc[c][r];
+                        }
+                    }
+                } else {
+                    for &p in self.block_pairs.get(k) {
+                        let (a, b) = self.pair_slots[p as usize];
+                        let ya = &wy[a as usize].1;
+                        let [w0, w1, w2] = &wy[b as usize].0;
+                        for r in 0..B {
+                            let [y0, y1, y2] = ya[r];
+                            let row = &mut acc[r];
+                            for c in 0..B {
+                                row[c] -= y0 * w0[c] + y1 * w1[c] + y2 * w2[c];
+                            }
                         }
                     }
                 }
