@@ -108,6 +108,9 @@ pub enum BlockError {
         /// Its image observations.
         rays: usize,
     },
+    /// A structure-from-motion point that only one image observes.
+    #[error("point {0} is observed in one image only: nothing fixes its depth")]
+    SingleRay(String),
     /// The options are not valid.
     #[error("invalid options: {0}")]
     Options(String),

@@ -4,7 +4,7 @@
 //! supported; the camera models already give their Jacobians for it).
 
 use super::outcome::{Outcome, Scene};
-use super::schur::{Observation, Projector, SchurModel, SchurProblem, StepRule};
+use super::schur::{Projector, SchurModel, SchurProblem, StepRule};
 use crate::geometry::{
     angle_axis_matrix, angle_axis_to_quaternion, quaternion_to_angle_axis,
     rotate_angle_axis_with_jacobian, CameraModel, Intrinsics,
@@ -116,13 +116,6 @@ pub fn adjust_colmap(
         rays[o.point as usize] += 1;
         seen[o.image as usize] = true;
     }
-    if let Some(i) = rays.iter().position(|&r| r == 1) {
-        return Err(BlockError::Undetermined {
-            point: model.points[i].id.to_string(),
-            rays: 1,
-        }
-        .into());
-    }
     let params: Vec<[f64; 6]> = model
         .images
         .iter()
@@ -131,26 +124,16 @@ pub fn adjust_colmap(
             [w[0], w[1], w[2], im.tvec[0], im.tvec[1], im.tvec[2]]
         })
         .collect();
-    let problem = SchurProblem {
+    // An image that observes no 3D point is held fixed.
+    let problem = SchurProblem::structure_from_motion(
         params,
-        fixed: seen.iter().map(|s| !s).collect(),
-        points: model.points.iter().map(|p| p.xyz).collect(),
-        observations: observations
-            .iter()
-            .map(|o| Observation {
-                image: o.image,
-                point: o.point,
-                xy: o.xy,
-                ap: 1.0,
-            })
-            .collect(),
-        control: Vec::new(),
-        sigma_ref: sigma,
-        length_scale: None,
-        gauge_freedom: 7,
-        image_names: model.images.iter().map(|im| im.name.clone()).collect(),
-        point_names: model.points.iter().map(|p| p.id.to_string()).collect(),
-    };
+        seen.iter().map(|s| !s).collect(),
+        model.points.iter().map(|p| p.xyz).collect(),
+        observations.iter().map(|o| (o.image, o.point, o.xy)),
+        sigma,
+        model.images.iter().map(|im| im.name.clone()).collect(),
+        model.points.iter().map(|p| p.id.to_string()).collect(),
+    )?;
     let mut schur = SchurModel::new(problem, projector, options, StepRule::LevenbergMarquardt)
         .map_err(BlockError::Options)?;
     let adjustment = run_schedule(&mut schur, options, observer);
@@ -358,9 +341,7 @@ mod tests {
         }
         one.points[0].track.truncate(1);
         match adjust_colmap(one, &options, 1.0, &mut |_| {}) {
-            Err(Error::Block(BlockError::Undetermined { point, rays: 1 })) => {
-                assert_eq!(point, "1000")
-            }
+            Err(Error::Block(BlockError::SingleRay(point))) => assert_eq!(point, "1000"),
             other => panic!("{:?}", other.map(|o| o.adjustment.status)),
         }
     }

@@ -71,37 +71,15 @@ pub fn adjust_bal(
     observer: &mut dyn FnMut(&TraceEntry),
 ) -> Result<Outcome, BlockError> {
     options.validate().map_err(BlockError::Options)?;
-    let mut rays = vec![0usize; bal.points.len()];
-    for o in &bal.observations {
-        rays[o.1 as usize] += 1;
-    }
-    if let Some(i) = rays.iter().position(|&r| r == 1) {
-        return Err(BlockError::Undetermined {
-            point: i.to_string(),
-            rays: 1,
-        });
-    }
-    let problem = SchurProblem {
-        params: bal.cameras.clone(),
-        fixed: vec![false; bal.cameras.len()],
-        points: bal.points.clone(),
-        observations: bal
-            .observations
-            .iter()
-            .map(|&(c, p, xy)| Observation {
-                image: c,
-                point: p,
-                xy,
-                ap: 1.0,
-            })
-            .collect(),
-        control: Vec::new(),
-        sigma_ref: sigma,
-        length_scale: None,
-        gauge_freedom: 7,
-        image_names: (0..bal.cameras.len()).map(|i| i.to_string()).collect(),
-        point_names: (0..bal.points.len()).map(|i| i.to_string()).collect(),
-    };
+    let problem = SchurProblem::structure_from_motion(
+        bal.cameras.clone(),
+        vec![false; bal.cameras.len()],
+        bal.points.clone(),
+        bal.observations.iter().copied(),
+        sigma,
+        (0..bal.cameras.len()).map(|i| i.to_string()).collect(),
+        (0..bal.points.len()).map(|i| i.to_string()).collect(),
+    )?;
     let mut model = SchurModel::new(problem, BalProjector, options, StepRule::LevenbergMarquardt)
         .map_err(BlockError::Options)?;
     let adjustment = run_schedule(&mut model, options, observer);

@@ -8,6 +8,7 @@ use rayon::prelude::*;
 
 use super::reduced::{BlockPattern, ReducedSolver, SolverKind};
 use super::small::inverse_spd3;
+use crate::problem::BlockError;
 use crate::robust::{
     GroupInfo, GroupKind, LinearSolver, Model, ModelFailure, Options, Status, StepReport,
 };
@@ -88,6 +89,49 @@ pub struct SchurProblem<const B: usize> {
     pub image_names: Vec<String>,
     /// Names of the points, for messages.
     pub point_names: Vec<String>,
+}
+
+impl<const B: usize> SchurProblem<B> {
+    /// A structure-from-motion problem: no control, no datum (gauge freedom 7), every image
+    /// observation with the a priori weight 1 (sigma `sigma` in pixels). A point that only one
+    /// image observes is refused: nothing fixes its depth.
+    pub fn structure_from_motion(
+        params: Vec<[f64; B]>,
+        fixed: Vec<bool>,
+        points: Vec<[f64; 3]>,
+        observations: impl Iterator<Item = (u32, u32, [f64; 2])>,
+        sigma: f64,
+        image_names: Vec<String>,
+        point_names: Vec<String>,
+    ) -> Result<Self, BlockError> {
+        let observations: Vec<Observation> = observations
+            .map(|(image, point, xy)| Observation {
+                image,
+                point,
+                xy,
+                ap: 1.0,
+            })
+            .collect();
+        let mut rays = vec![0usize; points.len()];
+        for o in &observations {
+            rays[o.point as usize] += 1;
+        }
+        if let Some(i) = rays.iter().position(|&r| r == 1) {
+            return Err(BlockError::SingleRay(point_names[i].clone()));
+        }
+        Ok(SchurProblem {
+            params,
+            fixed,
+            points,
+            observations,
+            control: Vec::new(),
+            sigma_ref: sigma,
+            length_scale: None,
+            gauge_freedom: 7,
+            image_names,
+            point_names,
+        })
+    }
 }
 
 /// Seconds spent in each part of the solver, summed over all iterations.
