@@ -88,6 +88,13 @@ pub trait Model {
     ) -> Result<StepReport, ModelFailure>;
     /// Which object points (or other unknowns the convergence test watches) are resolved by `p`.
     fn resolved(&self, p: &[f64]) -> Vec<bool>;
+    /// Redundancy numbers at the current estimate with the normal-equation weights `weights`
+    /// (as `step` gets them): per group, the sum over its components of the diagonal of
+    /// Q_vv P, so that they add up to n - u. `None`: this model cannot compute them.
+    fn redundancy_numbers(&mut self, weights: &[f64]) -> Option<Vec<f64>> {
+        let _ = weights;
+        None
+    }
 }
 
 /// A phase of the schedule.
