@@ -10,7 +10,7 @@ pub use bundle::{bundle_model, write_back, BundleModel, FrameProjector};
 pub use colmap::{adjust_colmap, ColmapProjector};
 pub use reduced::{BlockPattern, ReducedSolver};
 pub use schur::{
-    Observation, PointControl, Projector, SchurModel, SchurProblem, StepRule, Timings,
+    Cofactors, Observation, PointControl, Projector, SchurModel, SchurProblem, StepRule, Timings,
 };
 
 mod outcome;

@@ -1,10 +1,14 @@
 //! The reduced camera system: a symmetric matrix of 6x6 blocks (upper triangle stored by block
 //! columns), solved by a dense or a sparse Cholesky factorisation.
 
-use faer::linalg::solvers::Solve;
+use faer::linalg::solvers::{DenseSolveCore, Solve};
 use faer::sparse::linalg::solvers::{Llt as SparseLlt, SymbolicLlt};
 use faer::sparse::{SparseColMatRef, SymbolicSparseColMat};
 use faer::{Mat, Side};
+use rayon::prelude::*;
+
+/// Above this many unknowns the inverse is taken column block by column block.
+const DENSE_INVERSE_LIMIT: usize = 3000;
 
 /// The block pattern of the upper triangle: for block column j, the block rows i <= j.
 #[derive(Debug, Clone)]
@@ -106,28 +110,7 @@ impl ReducedSolver {
             }
             SolverKind::Sparse => {}
         }
-        let b = pattern.b;
-        let n = pattern.n * b;
-        let mut col_ptr = Vec::with_capacity(n + 1);
-        let mut row_idx = Vec::new();
-        let mut source = Vec::new();
-        col_ptr.push(0usize);
-        for bj in 0..pattern.n {
-            for c in 0..b {
-                for k in pattern.col_ptr[bj]..pattern.col_ptr[bj + 1] {
-                    let bi = pattern.rows[k];
-                    let last = if bi == bj { c + 1 } else { b };
-                    for r in 0..last {
-                        row_idx.push(bi * b + r);
-                        source.push(k * b * b + r * b + c);
-                    }
-                }
-                col_ptr.push(row_idx.len());
-            }
-        }
-        let symbolic = SymbolicSparseColMat::new_checked(n, n, col_ptr, None, row_idx);
-        let llt_symbolic = SymbolicLlt::try_new(symbolic.as_ref(), Side::Upper)
-            .map_err(|e| format!("symbolic Cholesky failed: {e:?}"))?;
+        let (symbolic, llt_symbolic, source) = sparse_structure(&pattern)?;
         let values = vec![0.0; source.len()];
         Ok(ReducedSolver {
             pattern,
@@ -184,24 +167,9 @@ impl ReducedSolver {
         }
         match &mut self.factor {
             Factor::Dense => {
-                let mut m = Mat::<f64>::zeros(n, n);
-                for bj in 0..self.pattern.n {
-                    for k in self.pattern.col_ptr[bj]..self.pattern.col_ptr[bj + 1] {
-                        let bi = self.pattern.rows[k];
-                        for r in 0..b {
-                            for c in 0..b {
-                                let v = blocks[k * b * b + r * b + c];
-                                m[(bi * b + r, bj * b + c)] = v;
-                                m[(bj * b + c, bi * b + r)] = v;
-                            }
-                        }
-                    }
-                }
-                let llt = m.llt(Side::Lower).map_err(|e| match e {
-                    faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index } => {
-                        NotPositiveDefinite { index: Some(index) }
-                    }
-                })?;
+                let llt = dense_matrix(&self.pattern, blocks)
+                    .llt(Side::Lower)
+                    .map_err(dense_error)?;
                 llt.solve_in_place(x.as_mut());
             }
             Factor::Sparse {
@@ -215,19 +183,170 @@ impl ReducedSolver {
                 }
                 let mat = SparseColMatRef::new(symbolic.as_ref(), values);
                 let llt = SparseLlt::try_new_with_symbolic(llt_symbolic.clone(), mat, Side::Upper)
-                    .map_err(|e| match e {
-                        faer::sparse::linalg::LltError::Numeric(
-                            faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot {
-                                index,
-                            },
-                        ) => NotPositiveDefinite { index: Some(index) },
-                        _ => NotPositiveDefinite { index: None },
-                    })?;
+                    .map_err(sparse_error)?;
                 llt.solve_in_place(x.as_mut());
             }
             Factor::Iterative { .. } => {}
         }
         Ok((0..n).map(|i| x[(i, 0)]).collect())
+    }
+
+    /// The blocks of S^-1 on the pattern of S, in the layout of `blocks`: a dense inverse for
+    /// small systems, otherwise sparse Cholesky solves against unit block columns, a few
+    /// columns at a time in parallel (never the dense inverse of a large system).
+    pub fn inverse_blocks(&self, blocks: &[f64]) -> Result<Vec<f64>, NotPositiveDefinite> {
+        self.inverse_blocks_with(blocks, DENSE_INVERSE_LIMIT)
+    }
+
+    fn inverse_blocks_with(
+        &self,
+        blocks: &[f64],
+        dense_limit: usize,
+    ) -> Result<Vec<f64>, NotPositiveDefinite> {
+        let pattern = &self.pattern;
+        let b = pattern.b;
+        let n = pattern.n * b;
+        let mut out = vec![0.0; pattern.rows.len() * b * b];
+        if n == 0 {
+            return Ok(out);
+        }
+        let copy_column = |out: &mut [f64], x: &Mat<f64>, j: usize, first_col: usize| {
+            for k in pattern.col_ptr[j]..pattern.col_ptr[j + 1] {
+                let bi = pattern.rows[k];
+                for r in 0..b {
+                    for c in 0..b {
+                        out[k * b * b + r * b + c] = x[(bi * b + r, first_col + c)];
+                    }
+                }
+            }
+        };
+        if n <= dense_limit {
+            let llt = dense_matrix(pattern, blocks)
+                .llt(Side::Lower)
+                .map_err(dense_error)?;
+            let inverse = llt.inverse();
+            for j in 0..pattern.n {
+                copy_column(&mut out, &inverse, j, j * b);
+            }
+            return Ok(out);
+        }
+        let built;
+        let (symbolic, llt_symbolic, source) = match &self.factor {
+            Factor::Sparse {
+                symbolic,
+                llt_symbolic,
+                source,
+                ..
+            } => (symbolic, llt_symbolic, source),
+            _ => {
+                built =
+                    sparse_structure(pattern).map_err(|_| NotPositiveDefinite { index: None })?;
+                (&built.0, &built.1, &built.2)
+            }
+        };
+        let values: Vec<f64> = source.iter().map(|&k| blocks[k]).collect();
+        let mat = SparseColMatRef::new(symbolic.as_ref(), &values);
+        let llt = SparseLlt::try_new_with_symbolic(llt_symbolic.clone(), mat, Side::Upper)
+            .map_err(sparse_error)?;
+        const COLUMNS: usize = 16;
+        let chunks: Vec<(usize, Vec<f64>)> = (0..pattern.n)
+            .step_by(COLUMNS)
+            .collect::<Vec<_>>()
+            .into_par_iter()
+            .map(|j0| {
+                let j1 = (j0 + COLUMNS).min(pattern.n);
+                let mut x = Mat::<f64>::zeros(n, (j1 - j0) * b);
+                for c in 0..(j1 - j0) * b {
+                    x[(j0 * b + c, c)] = 1.0;
+                }
+                llt.solve_in_place(x.as_mut());
+                let start = pattern.col_ptr[j0] * b * b;
+                let mut part = vec![0.0; (pattern.col_ptr[j1] - pattern.col_ptr[j0]) * b * b];
+                for j in j0..j1 {
+                    for k in pattern.col_ptr[j]..pattern.col_ptr[j + 1] {
+                        let bi = pattern.rows[k];
+                        for r in 0..b {
+                            for c in 0..b {
+                                part[k * b * b - start + r * b + c] =
+                                    x[(bi * b + r, (j - j0) * b + c)];
+                            }
+                        }
+                    }
+                }
+                (start, part)
+            })
+            .collect();
+        for (start, part) in chunks {
+            out[start..start + part.len()].copy_from_slice(&part);
+        }
+        Ok(out)
+    }
+}
+
+/// The scalar upper-triangle structure of a block pattern, its symbolic Cholesky, and for each
+/// scalar nonzero its index in the flat block storage.
+fn sparse_structure(
+    pattern: &BlockPattern,
+) -> Result<(SymbolicSparseColMat<usize>, SymbolicLlt<usize>, Vec<usize>), String> {
+    let b = pattern.b;
+    let n = pattern.n * b;
+    let mut col_ptr = Vec::with_capacity(n + 1);
+    let mut row_idx = Vec::new();
+    let mut source = Vec::new();
+    col_ptr.push(0usize);
+    for bj in 0..pattern.n {
+        for c in 0..b {
+            for k in pattern.col_ptr[bj]..pattern.col_ptr[bj + 1] {
+                let bi = pattern.rows[k];
+                let last = if bi == bj { c + 1 } else { b };
+                for r in 0..last {
+                    row_idx.push(bi * b + r);
+                    source.push(k * b * b + r * b + c);
+                }
+            }
+            col_ptr.push(row_idx.len());
+        }
+    }
+    let symbolic = SymbolicSparseColMat::new_checked(n, n, col_ptr, None, row_idx);
+    let llt_symbolic = SymbolicLlt::try_new(symbolic.as_ref(), Side::Upper)
+        .map_err(|e| format!("symbolic Cholesky failed: {e:?}"))?;
+    Ok((symbolic, llt_symbolic, source))
+}
+
+/// The dense symmetric matrix of the blocks.
+fn dense_matrix(pattern: &BlockPattern, blocks: &[f64]) -> Mat<f64> {
+    let b = pattern.b;
+    let n = pattern.n * b;
+    let mut m = Mat::<f64>::zeros(n, n);
+    for bj in 0..pattern.n {
+        for k in pattern.col_ptr[bj]..pattern.col_ptr[bj + 1] {
+            let bi = pattern.rows[k];
+            for r in 0..b {
+                for c in 0..b {
+                    let v = blocks[k * b * b + r * b + c];
+                    m[(bi * b + r, bj * b + c)] = v;
+                    m[(bj * b + c, bi * b + r)] = v;
+                }
+            }
+        }
+    }
+    m
+}
+
+fn dense_error(e: faer::linalg::cholesky::llt::factor::LltError) -> NotPositiveDefinite {
+    match e {
+        faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index } => {
+            NotPositiveDefinite { index: Some(index) }
+        }
+    }
+}
+
+fn sparse_error(e: faer::sparse::linalg::LltError) -> NotPositiveDefinite {
+    match e {
+        faer::sparse::linalg::LltError::Numeric(
+            faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index },
+        ) => NotPositiveDefinite { index: Some(index) },
+        _ => NotPositiveDefinite { index: None },
     }
 }
 
@@ -424,6 +543,32 @@ mod tests {
             assert!((xd[i] - xi[i]).abs() < 1e-10, "{i}: {} vs {}", xd[i], xi[i]);
         }
         assert!(cg.cg_iterations() >= 1 && cg.cg_iterations() <= 18);
+    }
+
+    #[test]
+    fn inverse_blocks_are_those_of_the_dense_inverse() {
+        let (pattern, blocks, _) = example();
+        let full = dense_matrix(&pattern, &blocks)
+            .llt(Side::Lower)
+            .unwrap()
+            .inverse();
+        for kind in [SolverKind::Dense, SolverKind::Sparse] {
+            let solver = ReducedSolver::new(pattern.clone(), kind).unwrap();
+            for limit in [0, 1000] {
+                let inv = solver.inverse_blocks_with(&blocks, limit).unwrap();
+                for bj in 0..pattern.n {
+                    for k in pattern.col_ptr[bj]..pattern.col_ptr[bj + 1] {
+                        let bi = pattern.rows[k];
+                        for r in 0..6 {
+                            for c in 0..6 {
+                                let want = full[(bi * 6 + r, bj * 6 + c)];
+                                assert!((inv[k * 36 + r * 6 + c] - want).abs() < 1e-13);
+                            }
+                        }
+                    }
+                }
+            }
+        }
     }
 
     #[test]

@@ -8,10 +8,14 @@ use rayon::prelude::*;
 
 use super::reduced::{BlockPattern, ReducedSolver, SolverKind};
 use super::small::inverse_spd3;
+
+mod precision;
+
 use crate::problem::BlockError;
 use crate::robust::{
     GroupInfo, GroupKind, LinearSolver, Model, ModelFailure, Options, Status, StepReport,
 };
+pub use precision::Cofactors;
 
 /// A camera model: image coordinates of a point from an image's parameter block.
 pub trait Projector<const B: usize>: Sync {
@@ -222,6 +226,8 @@ pub struct SchurModel<const B: usize, P: Projector<B>> {
     timings: Timings,
     wy_buffer: Vec<([[f64; B]; 3], [[f64; 3]; B])>,
     block_buffer: Vec<f64>,
+    /// V^-1 of each point from the last linear solve.
+    vinv_buffer: Vec<[f64; 9]>,
 }
 
 impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
@@ -418,6 +424,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             timings: Timings::default(),
             wy_buffer: Vec::new(),
             block_buffer: Vec::new(),
+            vinv_buffer: Vec::new(),
         })
     }
 
@@ -774,6 +781,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         self.timings.solves += 1;
         self.wy_buffer = wy;
         self.block_buffer = blocks;
+        self.vinv_buffer = vinv;
         Ok(LinearStep { dc, dp, predicted })
     }
 }
@@ -956,5 +964,9 @@ impl<const B: usize, P: Projector<B>> Model for SchurModel<B, P> {
                 images >= 2 || (images == 1 && (xy || z)) || (xy && z)
             })
             .collect()
+    }
+
+    fn redundancy_numbers(&mut self, weights: &[f64]) -> Option<Vec<f64>> {
+        self.cofactors(weights).ok().map(|c| c.redundancy)
     }
 }
