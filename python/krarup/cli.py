@@ -85,6 +85,15 @@ def _run_adjust(project_path, out, method, settings, threads, quiet, export=None
     if export is not None:
         result.export(export)
     _summary(result, out)
+    if result.precision is not None:
+        pr = result.precision
+        if pr["computed"]:
+            print(
+                f"precision: redundancy numbers sum to {pr['redundancy_sum']:.6g} "
+                f"({pr['seconds']:.3g} s)"
+            )
+        else:
+            print(f"precision: not computed: {pr['message']}")
     if project.format != "project":
         print(
             f"image cost 0.5*sum(r^2): {result.cost:.6g}; over the kept observations: "
@@ -95,11 +104,14 @@ def _run_adjust(project_path, out, method, settings, threads, quiet, export=None
 
 
 def cmd_adjust(args) -> int:
+    settings = _settings(args.set)
+    if args.precision:
+        settings["precision"] = "true"
     code, _ = _run_adjust(
         Path(args.project),
         Path(args.out),
         args.method,
-        _settings(args.set),
+        settings,
         args.threads,
         args.quiet,
         Path(args.export) if args.export else None,
@@ -145,6 +157,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--threads", type=int, help="worker threads (default: all cores)")
     p.add_argument("--quiet", action="store_true", help="no per-iteration lines")
+    p.add_argument(
+        "--precision",
+        action="store_true",
+        help="also compute standard deviations, redundancy numbers and reliability "
+        "(the same as --set precision=true)",
+    )
     p.add_argument(
         "--export",
         help="also write the adjusted model in its own format (BAL: a file; COLMAP: a folder, "

@@ -311,6 +311,16 @@ impl PyResult_ {
             "orientation",
             PyArray1::from_vec(py, flat).reshape([rows.len(), columns.len()])?,
         )?;
+        if let Some(sd) = self.outcome.image_sd_rows(self.angle_to_radians) {
+            let flat: Vec<f64> = sd
+                .iter()
+                .flat_map(|r| (0..columns.len()).map(|c| r.get(c).copied().unwrap_or(f64::NAN)))
+                .collect();
+            d.set_item(
+                "sd",
+                PyArray1::from_vec(py, flat).reshape([rows.len(), columns.len()])?,
+            )?;
+        }
         Ok(d)
     }
     /// Adjusted object points: dict with `point`, `xyz` (n, 3), `rays`, `resolved`.
@@ -335,7 +345,41 @@ impl PyResult_ {
             "resolved",
             PyArray1::from_vec(py, rows.iter().map(|r| r.3).collect()),
         )?;
+        if let Some(sd) = self.outcome.point_sd_rows() {
+            let flat: Vec<f64> = sd.iter().flatten().copied().collect();
+            d.set_item("sd", PyArray1::from_vec(py, flat).reshape([rows.len(), 3])?)?;
+        }
         Ok(d)
+    }
+    /// Precision and reliability (option `precision`): None when not asked for; otherwise a
+    /// dict with `computed`, and either `message` or `redundancy_sum`, `seconds` and, per
+    /// group, `redundancy`, `w`, `tau`, `mdb`, `mdb_effect`.
+    #[getter]
+    fn precision<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyDict>>> {
+        let Some(precision) = &self.outcome.precision else {
+            return Ok(None);
+        };
+        let d = PyDict::new(py);
+        match precision {
+            Err(m) => {
+                d.set_item("computed", false)?;
+                d.set_item("message", m)?;
+            }
+            Ok(p) => {
+                d.set_item("computed", true)?;
+                d.set_item("redundancy_sum", p.redundancy_sum)?;
+                d.set_item("seconds", p.seconds)?;
+                let column = |f: fn(&krarup_core::robust::GroupReliability) -> f64| {
+                    PyArray1::from_vec(py, p.groups.iter().map(f).collect())
+                };
+                d.set_item("redundancy", column(|g| g.redundancy))?;
+                d.set_item("w", column(|g| g.w))?;
+                d.set_item("tau", column(|g| g.tau))?;
+                d.set_item("mdb", column(|g| g.mdb))?;
+                d.set_item("mdb_effect", column(|g| g.mdb_effect))?;
+            }
+        }
+        Ok(Some(d))
     }
     /// 0.5 times the sum of squared image residuals over all image observations (image units).
     #[getter]
@@ -372,6 +416,7 @@ impl PyResult_ {
         d.set_item("schur", t.schur)?;
         d.set_item("factorization", t.factorization)?;
         d.set_item("solves", t.solves)?;
+        d.set_item("cg_iterations", t.cg_iterations)?;
         d.set_item("sparse", self.outcome.sparse)?;
         Ok(d)
     }

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use serde_json::json;
 
-use crate::robust::{Adjustment, GroupKind};
+use crate::robust::{Adjustment, GroupKind, GroupReliability, DELTA0, W_CRITICAL};
 use crate::solve::Outcome;
 
 /// What the results writer needs besides the outcome.
@@ -37,6 +37,7 @@ struct GroupRow {
     u: f64,
     p: f64,
     gross: bool,
+    reliability: Option<GroupReliability>,
 }
 
 fn group_rows(outcome: &Outcome) -> Vec<GroupRow> {
@@ -54,15 +55,21 @@ fn group_rows(outcome: &Outcome) -> Vec<GroupRow> {
             u: a.u[g],
             p: a.p[g],
             gross: a.gross[g],
+            reliability: outcome.precision().map(|pr| pr.groups[g]),
         })
         .collect()
 }
 
-fn observations_csv(rows: &[&GroupRow]) -> String {
-    let mut s = String::from("kind,image,point,v1,v2,r,u,p,gross\n");
+fn observations_csv(rows: &[&GroupRow], reliability: bool) -> String {
+    let mut s = String::from("kind,image,point,v1,v2,r,u,p,gross");
+    s.push_str(if reliability {
+        ",redundancy,w,tau,mdb,mdb_effect\n"
+    } else {
+        "\n"
+    });
     for r in rows {
         let v2 = r.v.get(1).map(|&x| num(x)).unwrap_or_default();
-        let _ = writeln!(
+        let _ = write!(
             s,
             "{},{},{},{},{},{},{},{},{}",
             r.kind.name(),
@@ -75,6 +82,25 @@ fn observations_csv(rows: &[&GroupRow]) -> String {
             num(r.p),
             u8::from(r.gross)
         );
+        if reliability {
+            let q = r.reliability.unwrap_or(GroupReliability {
+                redundancy: f64::NAN,
+                w: f64::NAN,
+                tau: f64::NAN,
+                mdb: f64::NAN,
+                mdb_effect: f64::NAN,
+            });
+            let _ = write!(
+                s,
+                ",{},{},{},{},{}",
+                num(q.redundancy),
+                num(q.w),
+                num(q.tau),
+                num(q.mdb),
+                num(q.mdb_effect)
+            );
+        }
+        s.push('\n');
     }
     s
 }
@@ -152,6 +178,15 @@ pub fn write_results(
         t["sparse"] = json!(outcome.sparse);
         t
     });
+    if let Some(precision) = &outcome.precision {
+        let value = match precision {
+            Ok(p) => {
+                json!({"computed": true, "redundancy_sum": p.redundancy_sum, "seconds": p.seconds, "delta0": DELTA0, "w_critical": W_CRITICAL, "sigma0_scales": "standard deviations are sigma0 times the square roots of the cofactors"})
+            }
+            Err(m) => json!({"computed": false, "message": m}),
+        };
+        summary.insert("precision".into(), value);
+    }
     for (k, v) in &ctx.extra {
         summary.insert(k.clone(), v.clone());
     }
@@ -168,7 +203,17 @@ pub fn write_results(
         images.push(',');
         images.push_str(c);
     }
-    images.push_str(if block.is_some() { ",fixed\n" } else { "\n" });
+    if block.is_some() {
+        images.push_str(",fixed");
+    }
+    let image_sd = outcome.image_sd_rows(ctx.angle_to_radians);
+    if image_sd.is_some() {
+        for c in outcome.image_columns() {
+            images.push_str(",s");
+            images.push_str(c);
+        }
+    }
+    images.push('\n');
     for (k, (name, values)) in image_rows.iter().enumerate() {
         images.push_str(&csv_field(name));
         if let Some(b) = block {
@@ -182,11 +227,23 @@ pub fn write_results(
         if let Some(b) = block {
             let _ = write!(images, ",{}", u8::from(b.images[k].fixed));
         }
+        if let Some(sd) = &image_sd {
+            for c in 0..values.len() {
+                images.push(',');
+                images.push_str(&sd[k].get(c).map(|&x| num(x)).unwrap_or_default());
+            }
+        }
         images.push('\n');
     }
-    let mut points = String::from("point,X,Y,Z,rays,resolved\n");
-    for (name, p, rays, resolved) in &point_rows {
-        let _ = writeln!(
+    let point_sd = outcome.point_sd_rows();
+    let mut points = String::from("point,X,Y,Z,rays,resolved");
+    points.push_str(if point_sd.is_some() {
+        ",sX,sY,sZ\n"
+    } else {
+        "\n"
+    });
+    for (k, (name, p, rays, resolved)) in point_rows.iter().enumerate() {
+        let _ = write!(
             points,
             "{},{},{},{},{},{}",
             csv_field(name),
@@ -196,6 +253,16 @@ pub fn write_results(
             rays,
             u8::from(*resolved)
         );
+        if let Some(sd) = &point_sd {
+            let _ = write!(
+                points,
+                ",{},{},{}",
+                num(sd[k][0]),
+                num(sd[k][1]),
+                num(sd[k][2])
+            );
+        }
+        points.push('\n');
     }
     let mut checks = String::from("point,dX,dY,dZ\n");
     for (name, d) in outcome.check_points() {
@@ -209,10 +276,14 @@ pub fn write_results(
         );
     }
 
+    let with_reliability = outcome.precision().is_some();
     let files = [
         ("summary.json", summary_text),
-        ("observations.csv", observations_csv(&all)),
-        ("gross_errors.csv", observations_csv(&gross)),
+        ("observations.csv", observations_csv(&all, with_reliability)),
+        (
+            "gross_errors.csv",
+            observations_csv(&gross, with_reliability),
+        ),
         ("images.csv", images),
         ("points.csv", points),
         ("check_points.csv", checks),

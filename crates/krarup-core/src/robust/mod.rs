@@ -1,10 +1,12 @@
 //! Weight functions and the reweighting schedule (SPEC.md), generic over the adjustment model.
 
 mod options;
+mod reliability;
 mod schedule;
 mod weight;
 
 pub use options::{LinearSolver, Method, Options};
+pub use reliability::{reliability, GroupReliability, DELTA0, W_CRITICAL};
 pub use schedule::{
     run_schedule, Adjustment, GroupInfo, GroupKind, Model, ModelFailure, Phase, Status, StepReport,
     TraceEntry,

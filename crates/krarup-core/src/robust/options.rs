@@ -170,6 +170,9 @@ pub struct Options {
     pub cg_max_iterations: usize,
     /// Levenberg-Marquardt retries of a step that increased the weighted sum of squares.
     pub max_damping_retries: usize,
+    /// Also compute standard deviations, redundancy numbers and reliability (needs the inverse
+    /// of the normal equations; the method itself does not).
+    pub precision: bool,
 }
 
 impl Default for Options {
@@ -205,6 +208,7 @@ impl Default for Options {
             cg_tolerance: 1e-8,
             cg_max_iterations: 500,
             max_damping_retries: 10,
+            precision: false,
         }
     }
 }
@@ -239,7 +243,7 @@ fn parse_bool(name: &str, value: &str) -> Result<bool, String> {
 
 impl Options {
     /// The names of all options, as accepted by [`Options::set`].
-    pub const NAMES: [&'static str; 30] = [
+    pub const NAMES: [&'static str; 31] = [
         "method",
         "ls_iterations",
         "ls_max_iterations",
@@ -270,6 +274,7 @@ impl Options {
         "cg_tolerance",
         "cg_max_iterations",
         "max_damping_retries",
+        "precision",
     ];
 
     /// Set one option from its textual value (`--set name=value`, project.toml). Values are
@@ -307,6 +312,7 @@ impl Options {
             "cg_tolerance" => self.cg_tolerance = parse_number(name, v)?,
             "cg_max_iterations" => self.cg_max_iterations = parse_count(name, v)?,
             "max_damping_retries" => self.max_damping_retries = parse_count(name, v)?,
+            "precision" => self.precision = parse_bool(name, v)?,
             _ => {
                 return Err(format!(
                     "unknown option '{name}' (known: {})",

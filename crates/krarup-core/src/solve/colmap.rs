@@ -166,7 +166,7 @@ pub fn adjust_colmap(
     }
     Ok(Outcome::new(
         adjustment,
-        &schur,
+        &mut schur,
         Scene::Colmap(model),
         Vec::new(),
         options,

@@ -35,7 +35,7 @@ pub fn adjust(
     write_back(&mut block, model.problem());
     Ok(Outcome::new(
         adjustment,
-        &model,
+        &mut model,
         Scene::Block(block),
         control_groups,
         options,
@@ -87,7 +87,7 @@ pub fn adjust_bal(
     bal.points = model.problem().points.clone();
     Ok(Outcome::new(
         adjustment,
-        &model,
+        &mut model,
         Scene::Bal(bal),
         Vec::new(),
         options,

@@ -4,7 +4,9 @@
 use super::schur::{Projector, SchurModel, Timings};
 use crate::io::{BalProblem, ColmapModel};
 use crate::problem::Block;
-use crate::robust::{Adjustment, GroupKind, Model, Options};
+use std::time::Instant;
+
+use crate::robust::{reliability, Adjustment, GroupKind, GroupReliability, Model, Options};
 
 /// The adjusted input.
 #[derive(Debug, Clone)]
@@ -40,6 +42,76 @@ pub struct Outcome {
     pub timings: Timings,
     /// The options of the run.
     pub options: Options,
+    /// Standard deviations and reliability, when the option `precision` asked for them; the
+    /// error says why they could not be computed.
+    pub precision: Option<Result<Precision, String>>,
+}
+
+/// Standard deviations (sigma0 times the square roots of the cofactors) and reliability.
+#[derive(Debug, Clone)]
+pub struct Precision {
+    /// Per image, the standard deviations of its parameters (radians for angles); `None`: fixed.
+    pub images: Vec<Option<Vec<f64>>>,
+    /// Per object point, the standard deviations of X, Y, Z (NaN for points not observed).
+    pub points: Vec<[f64; 3]>,
+    /// Per observation group, its reliability.
+    pub groups: Vec<GroupReliability>,
+    /// Sum of the redundancy numbers (n - u for least squares).
+    pub redundancy_sum: f64,
+    /// Seconds spent on the inverse.
+    pub seconds: f64,
+}
+
+impl Precision {
+    fn compute<const B: usize, P: Projector<B>>(
+        model: &mut SchurModel<B, P>,
+        adjustment: &Adjustment,
+        options: &Options,
+    ) -> Result<Precision, String> {
+        if !adjustment.status.ran() {
+            return Err(format!(
+                "no precision: the adjustment ended {}",
+                adjustment.status.name()
+            ));
+        }
+        let t0 = Instant::now();
+        // The normal equations of the final weights, bounded as the schedule bounds them.
+        let weights: Vec<f64> = model
+            .groups()
+            .iter()
+            .zip(&adjustment.p)
+            .map(|(g, &p)| {
+                g.ap * p.clamp(options.normal_weight_floor, options.normal_weight_ceiling)
+            })
+            .collect();
+        let cof = model.cofactors(&weights).map_err(|f| f.message)?;
+        let s0 = adjustment.sigma0;
+        let images = cof
+            .images
+            .iter()
+            .map(|q| q.map(|q| (0..B).map(|k| s0 * q[k][k].sqrt()).collect()))
+            .collect();
+        let points = cof
+            .points
+            .iter()
+            .map(|q| [0, 4, 8].map(|k| s0 * q[k].sqrt()))
+            .collect();
+        let groups = reliability(
+            model.groups(),
+            &adjustment.r,
+            &cof.redundancy,
+            &cof.point_influence,
+            model.sigma_ref(),
+            s0,
+        );
+        Ok(Precision {
+            images,
+            points,
+            groups,
+            redundancy_sum: cof.redundancy.iter().sum(),
+            seconds: t0.elapsed().as_secs_f64(),
+        })
+    }
 }
 
 /// One row of the image table: the name and the values.
@@ -48,11 +120,15 @@ pub type ImageRow = (String, Vec<f64>);
 impl Outcome {
     pub(crate) fn new<const B: usize, P: Projector<B>>(
         adjustment: Adjustment,
-        model: &SchurModel<B, P>,
+        model: &mut SchurModel<B, P>,
         scene: Scene,
         control_groups: Vec<(usize, bool)>,
         options: &Options,
     ) -> Outcome {
+        let timings = model.timings();
+        let precision = options
+            .precision
+            .then(|| Precision::compute(model, &adjustment, options));
         let rays = model.rays().to_vec();
         let active = rays.iter().map(|&r| r > 0).collect();
         Outcome {
@@ -64,9 +140,15 @@ impl Outcome {
             length_scale: model.length_scale(),
             sigma_ref: model.sigma_ref(),
             sparse: model.is_sparse(),
-            timings: model.timings(),
+            timings,
             options: options.clone(),
+            precision,
         }
+    }
+
+    /// The computed precision, if any.
+    pub fn precision(&self) -> Option<&Precision> {
+        self.precision.as_ref().and_then(|p| p.as_ref().ok())
     }
 
     /// The block, for project input.
@@ -169,6 +251,42 @@ impl Outcome {
                 })
                 .collect(),
         }
+    }
+
+    /// Standard deviations of the image parameters in the columns and units of `image_rows`
+    /// (empty for fixed images), when precision was computed.
+    pub fn image_sd_rows(&self, angle_to_radians: f64) -> Option<Vec<Vec<f64>>> {
+        let precision = self.precision()?;
+        let block = matches!(self.scene, Scene::Block(_));
+        Some(
+            precision
+                .images
+                .iter()
+                .map(|sd| match sd {
+                    Some(sd) if block => sd
+                        .iter()
+                        .enumerate()
+                        .map(|(k, &x)| if k >= 3 { x / angle_to_radians } else { x })
+                        .collect(),
+                    Some(sd) => sd.clone(),
+                    None => Vec::new(),
+                })
+                .collect(),
+        )
+    }
+
+    /// Standard deviations of the points of `point_rows`, when precision was computed.
+    pub fn point_sd_rows(&self) -> Option<Vec<[f64; 3]>> {
+        let precision = self.precision()?;
+        Some(
+            precision
+                .points
+                .iter()
+                .zip(&self.active)
+                .filter(|(_, &a)| a)
+                .map(|(sd, _)| *sd)
+                .collect(),
+        )
     }
 
     /// The adjusted points that took part: name, coordinates, rays, resolved.
