@@ -94,6 +94,9 @@ DEFAULTS = {
     "exact_approximations": False,
     "write_points": False,
     "approx_point_error": 1.0,  # m
+    # camera distortion (mm units; image_unit mm only) and the parameters to estimate
+    "distortion": None,  # e.g. {"K1": 2e-8, "P1": 1e-7}; see docs/calibration.md
+    "estimate": None,  # e.g. ["K1", "K2"]: written to project.toml (self-calibration)
     # output
     "name": "simulated block",
     "camera_id": "cam1",
@@ -210,7 +213,28 @@ def _options(options):
         raise ValueError("sigma_image must be positive (use noise=False for no noise)")
     if not opt["noise"]:
         opt["noise_scale"] = 0.0
+    opt["distortion"] = dict(opt["distortion"] or {})
+    unknown = sorted(set(opt["distortion"]) - set(DISTORTION_TERMS))
+    if unknown:
+        raise ValueError(f"unknown distortion term(s) {unknown}; valid: {list(DISTORTION_TERMS)}")
+    if opt["distortion"] and opt["image_unit"] != "mm":
+        raise ValueError("distortion is simulated in mm: use image_unit='mm'")
     return opt, unit
+
+
+DISTORTION_TERMS = ("K1", "K2", "K3", "P1", "P2", "B1", "B2")
+
+
+def distortion(xy, terms):
+    """Brown's radial and decentring distortion with affinity and shear at the ideal image
+    coordinates ``xy`` (N, 2), principal point at the origin (docs/calibration.md)."""
+    g = {k: float(terms.get(k, 0.0)) for k in DISTORTION_TERMS}
+    x, y = xy[:, 0], xy[:, 1]
+    r2 = x * x + y * y
+    radial = g["K1"] * r2 + g["K2"] * r2**2 + g["K3"] * r2**3
+    dx = x * radial + g["P1"] * (r2 + 2 * x * x) + 2 * g["P2"] * x * y + g["B1"] * x + g["B2"] * y
+    dy = y * radial + g["P2"] * (r2 + 2 * y * y) + 2 * g["P1"] * x * y
+    return np.stack([dx, dy], axis=-1)
 
 
 def _terrain(rng, extent, relief):
@@ -476,8 +500,10 @@ def _project_toml(opt, unit, files):
         f"id = {json.dumps(opt['camera_id'])}",
         f"principal_distance = {c!r}",
         "principal_point = [0.0, 0.0]",
-        "",
     ]
+    if opt["estimate"]:
+        lines.append(f"estimate = {json.dumps(list(opt['estimate']))}")
+    lines.append("")
     return "\n".join(lines)
 
 
@@ -547,6 +573,8 @@ def simulate(outdir, *, seed, **options):
 
     # observations; drop points with fewer than two rays
     obs_img, obs_pt, obs_mm = _observe(opt, eo, xyz)
+    if opt["distortion"]:
+        obs_mm = obs_mm + distortion(obs_mm, opt["distortion"])
     rays = np.bincount(obs_pt, minlength=len(xyz))
     keep = rays >= 2
     new_index = np.cumsum(keep) - 1
@@ -644,6 +672,7 @@ def simulate(outdir, *, seed, **options):
             "principal_point": [0.0, 0.0],
             "format_size": fmt * unit,
             "pixel_size": opt["pixel_size"] if unit != 1.0 else None,
+            "distortion": opt["distortion"],
         },
         "base_length": base,
         "strip_spacing": spacing,

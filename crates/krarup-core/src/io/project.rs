@@ -4,10 +4,10 @@ use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 
 use super::table::{InputError, Table};
-use crate::geometry::FrameCamera;
+use crate::geometry::{Calibration, FrameCamera, PARAMETERS, PARAMETER_NAMES};
 use crate::problem::{
-    forward_intersection, Block, Camera, CameraId, ControlPoint, Image, ImageId, ImageObservation,
-    Point, PointId,
+    forward_intersection, Block, Camera, CameraId, ControlPoint, Estimated, Image, ImageId,
+    ImageObservation, Point, PointId,
 };
 use crate::robust::Options;
 
@@ -172,6 +172,124 @@ impl Toml<'_> {
     }
 }
 
+/// Index of the first of Ebner's parameters in [`PARAMETER_NAMES`].
+const EBNER: usize = 10;
+
+/// The additional parameters of a `[[camera]]` table and its `estimate` / `sigmas` keys.
+fn read_calibration(
+    t: &Toml<'_>,
+    c: &toml::Table,
+    prefix: &str,
+    model: FrameCamera,
+) -> Result<(Calibration, Vec<Estimated>), InputError> {
+    let mut cal = Calibration::new(model);
+    for (k, name) in PARAMETER_NAMES.iter().enumerate().take(EBNER).skip(3) {
+        if let Some(v) = t.number(c, name, &format!("{prefix}.{name}"))? {
+            cal.values[k] = v;
+        }
+    }
+    let ebner_key = format!("{prefix}.ebner");
+    match c.get("ebner") {
+        None => {}
+        Some(toml::Value::Array(a)) if a.len() == 12 => {
+            for (i, v) in a.iter().enumerate() {
+                cal.values[EBNER + i] = match v {
+                    toml::Value::Float(f) if f.is_finite() => *f,
+                    toml::Value::Integer(n) => *n as f64,
+                    _ => return Err(t.err(&ebner_key, "expected 12 numbers")),
+                };
+            }
+        }
+        Some(_) => return Err(t.err(&ebner_key, "expected a list of 12 numbers (E1 ... E12)")),
+    }
+    let base = t.positive(c, "ebner_base", &format!("{prefix}.ebner_base"))?;
+    let estimate_key = format!("{prefix}.estimate");
+    let mut free: Vec<usize> = Vec::new();
+    match c.get("estimate") {
+        None => {}
+        Some(toml::Value::Array(a)) => {
+            for v in a {
+                let toml::Value::String(name) = v else {
+                    return Err(t.err(&estimate_key, "expected a list of parameter names"));
+                };
+                let indices: Vec<usize> = match name.as_str() {
+                    "principal_point" => vec![1, 2],
+                    "ebner" => (EBNER..PARAMETERS).collect(),
+                    other => match PARAMETER_NAMES.iter().position(|n| *n == other) {
+                        Some(k) => vec![k],
+                        None => {
+                            return Err(t.err(
+                                &estimate_key,
+                                format!(
+                                    "unknown camera parameter '{other}' (known: {}, principal_point, ebner)",
+                                    PARAMETER_NAMES.join(", ")
+                                ),
+                            ))
+                        }
+                    },
+                };
+                for k in indices {
+                    if free.contains(&k) {
+                        return Err(t.err(
+                            &estimate_key,
+                            format!("'{}' is named twice", PARAMETER_NAMES[k]),
+                        ));
+                    }
+                    free.push(k);
+                }
+            }
+        }
+        Some(_) => return Err(t.err(&estimate_key, "expected a list of parameter names")),
+    }
+    free.sort_unstable();
+    let uses_ebner =
+        free.iter().any(|&k| k >= EBNER) || cal.values[EBNER..].iter().any(|&v| v != 0.0);
+    match base {
+        Some(b) => cal.ebner_base = b,
+        None if uses_ebner => {
+            return Err(t.err(
+                &format!("{prefix}.ebner_base"),
+                "Ebner's parameters need ebner_base, the grid spacing b in image units",
+            ))
+        }
+        None => {}
+    }
+    let sigmas_key = format!("{prefix}.sigmas");
+    let mut estimate: Vec<Estimated> = free
+        .iter()
+        .map(|&index| Estimated { index, sigma: None })
+        .collect();
+    match c.get("sigmas") {
+        None => {}
+        Some(toml::Value::Table(table)) => {
+            for (name, v) in table {
+                let sigma = match v {
+                    toml::Value::Float(f) if f.is_finite() && *f > 0.0 => *f,
+                    toml::Value::Integer(n) if *n > 0 => *n as f64,
+                    _ => {
+                        return Err(t.err(
+                            &sigmas_key,
+                            format!("sigma of '{name}' must be a positive number"),
+                        ))
+                    }
+                };
+                let Some(e) = estimate
+                    .iter_mut()
+                    .find(|e| PARAMETER_NAMES[e.index] == name.as_str())
+                else {
+                    return Err(t.err(
+                        &sigmas_key,
+                        format!("'{name}' has a sigma but is not in estimate"),
+                    ));
+                };
+                e.sigma = Some(sigma);
+            }
+        }
+        Some(_) => return Err(t.err(&sigmas_key, "expected a table such as { K1 = 1e-6 }")),
+    }
+    Ok((cal, estimate))
+}
+
 /// Read a project: `path` is project.toml or the folder holding it.
 /// Bad files give [`crate::Error::Input`]; a block that cannot be adjusted (no datum, a point
 /// that neither rays nor control fix) gives [`crate::Error::Block`].
@@ -316,7 +434,17 @@ fn read_files(path: &Path) -> Result<Project, InputError> {
                 let toml::Value::Table(c) = entry else {
                     return Err(t.err("camera", "expected [[camera]] tables"));
                 };
-                t.only_keys(c, &["id", "principal_distance", "principal_point"], &prefix)?;
+                let mut allowed = vec![
+                    "id",
+                    "principal_distance",
+                    "principal_point",
+                    "ebner",
+                    "ebner_base",
+                    "estimate",
+                    "sigmas",
+                ];
+                allowed.extend_from_slice(&PARAMETER_NAMES[3..EBNER]);
+                t.only_keys(c, &allowed, &prefix)?;
                 let id = t
                     .string(c, "id", &format!("{prefix}.id"))?
                     .filter(|s| !s.is_empty())
@@ -361,13 +489,17 @@ fn read_files(path: &Path) -> Result<Project, InputError> {
                         format!("duplicate camera id '{id}'"),
                     ));
                 }
+                let model = FrameCamera {
+                    principal_distance: pd,
+                    x0: pp[0],
+                    y0: pp[1],
+                };
+                let (calibration, estimate) = read_calibration(&t, c, &prefix, model)?;
                 cameras.push(Camera {
                     name: id.to_string(),
-                    model: FrameCamera {
-                        principal_distance: pd,
-                        x0: pp[0],
-                        y0: pp[1],
-                    },
+                    model,
+                    calibration,
+                    estimate,
                 });
             }
         }

@@ -4,7 +4,7 @@ mod intersection;
 
 pub use intersection::forward_intersection;
 
-use crate::geometry::FrameCamera;
+use crate::geometry::{Calibration, FrameCamera};
 
 /// Index of a camera in [`Block::cameras`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -21,8 +21,21 @@ pub struct PointId(pub u32);
 pub struct Camera {
     /// Identifier from the input.
     pub name: String,
-    /// The interior orientation.
+    /// The interior orientation without distortion (c, x0, y0 of `calibration`).
     pub model: FrameCamera,
+    /// Interior orientation and additional parameters (adjusted on output when estimated).
+    pub calibration: Calibration,
+    /// The parameters to estimate (self-calibration), ascending.
+    pub estimate: Vec<Estimated>,
+}
+
+/// A camera parameter to estimate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Estimated {
+    /// Index into [`crate::geometry::PARAMETER_NAMES`].
+    pub index: usize,
+    /// A priori sigma: the input value becomes a weighted observation; `None`: free.
+    pub sigma: Option<f64>,
 }
 
 /// An image with its exterior orientation.

@@ -32,7 +32,7 @@ pub fn adjust(
     block.check_geometry()?;
     let (mut model, control_groups) = bundle_model(&block, options).map_err(BlockError::Options)?;
     let adjustment = run_schedule(&mut model, options, observer);
-    write_back(&mut block, model.problem());
+    write_back(&mut block, &model);
     Ok(Outcome::new(
         adjustment,
         &mut model,

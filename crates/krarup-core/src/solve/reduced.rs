@@ -150,20 +150,36 @@ impl ReducedSolver {
 
     /// Solve S x = rhs for the blocks of S (row-major 6x6, upper triangle by block columns).
     pub fn solve(&mut self, blocks: &[f64], rhs: &[f64]) -> Result<Vec<f64>, NotPositiveDefinite> {
+        let mut x = self.solve_many(blocks, &[rhs])?;
+        Ok(x.pop().unwrap_or_default())
+    }
+
+    /// Solve S x = rhs for several right-hand sides with one factorisation.
+    pub fn solve_many(
+        &mut self,
+        blocks: &[f64],
+        rhs: &[&[f64]],
+    ) -> Result<Vec<Vec<f64>>, NotPositiveDefinite> {
         if let Factor::Iterative {
             tolerance,
             max_iterations,
         } = self.factor
         {
-            let (x, iterations) = pcg(&self.pattern, blocks, rhs, tolerance, max_iterations)?;
-            self.cg_iterations += iterations;
-            return Ok(x);
+            let mut out = Vec::with_capacity(rhs.len());
+            for r in rhs {
+                let (x, iterations) = pcg(&self.pattern, blocks, r, tolerance, max_iterations)?;
+                self.cg_iterations += iterations;
+                out.push(x);
+            }
+            return Ok(out);
         }
         let b = self.pattern.b;
         let n = self.pattern.n * b;
-        let mut x = Mat::<f64>::zeros(n, 1);
-        for (i, &v) in rhs.iter().enumerate() {
-            x[(i, 0)] = v;
+        let mut x = Mat::<f64>::zeros(n, rhs.len());
+        for (j, r) in rhs.iter().enumerate() {
+            for (i, &v) in r.iter().enumerate() {
+                x[(i, j)] = v;
+            }
         }
         match &mut self.factor {
             Factor::Dense => {
@@ -188,7 +204,9 @@ impl ReducedSolver {
             }
             Factor::Iterative { .. } => {}
         }
-        Ok((0..n).map(|i| x[(i, 0)]).collect())
+        Ok((0..rhs.len())
+            .map(|j| (0..n).map(|i| x[(i, j)]).collect())
+            .collect())
     }
 
     /// The blocks of S^-1 on the pattern of S, in the layout of `blocks`: a dense inverse for

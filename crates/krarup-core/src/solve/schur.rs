@@ -9,12 +9,14 @@ use rayon::prelude::*;
 use super::reduced::{BlockPattern, ReducedSolver, SolverKind};
 use super::small::inverse_spd3;
 
+mod border;
 mod precision;
 
 use crate::problem::BlockError;
 use crate::robust::{
     GroupInfo, GroupKind, LinearSolver, Model, ModelFailure, Options, Status, StepReport,
 };
+pub use border::{SharedJacobian, SharedPrior};
 pub use precision::Cofactors;
 
 /// A camera model: image coordinates of a point from an image's parameter block.
@@ -30,6 +32,27 @@ pub trait Projector<const B: usize>: Sync {
     ) -> ([f64; 2], [[f64; B]; 2], [[f64; 3]; 2]);
     /// The projection centre of an image (for the viewing-distance estimate).
     fn centre(&self, params: &[f64; B]) -> [f64; 3];
+    /// Number of parameters shared between images (free camera parameters); none by default.
+    fn shared_count(&self) -> usize {
+        0
+    }
+    /// Names of the shared parameters, for messages and results.
+    fn shared_names(&self) -> Vec<String> {
+        Vec::new()
+    }
+    /// Current values of the shared parameters.
+    fn shared_values(&self) -> Vec<f64> {
+        Vec::new()
+    }
+    /// Replace the values of the shared parameters.
+    fn set_shared(&mut self, values: &[f64]) {
+        let _ = values;
+    }
+    /// The shared parameters an observation in `image` depends on, with its Jacobian.
+    fn shared_jacobian(&self, image: usize, params: &[f64; B], point: &[f64; 3]) -> SharedJacobian {
+        let _ = (image, params, point);
+        SharedJacobian::NONE
+    }
 }
 
 /// One image observation of the generic model.
@@ -82,6 +105,8 @@ pub struct SchurProblem<const B: usize> {
     pub observations: Vec<Observation>,
     /// Control groups, after the image groups.
     pub control: Vec<PointControl>,
+    /// A priori values of shared (camera) parameters, groups after the control groups.
+    pub shared_priors: Vec<SharedPrior>,
     /// A priori sigma of unit weight.
     pub sigma_ref: f64,
     /// The convergence length (flying height); `None`: the viewing-distance estimate.
@@ -129,6 +154,7 @@ impl<const B: usize> SchurProblem<B> {
             points,
             observations,
             control: Vec::new(),
+            shared_priors: Vec::new(),
             sigma_ref: sigma,
             length_scale: None,
             gauge_freedom: 7,
@@ -192,6 +218,7 @@ struct Eval<const B: usize> {
 struct LinearStep<const B: usize> {
     dc: Vec<[f64; B]>,
     dp: Vec<[f64; 3]>,
+    dg: Vec<f64>,
     predicted: f64,
 }
 
@@ -228,6 +255,12 @@ pub struct SchurModel<const B: usize, P: Projector<B>> {
     block_buffer: Vec<f64>,
     /// V^-1 of each point from the last linear solve.
     vinv_buffer: Vec<[f64; 9]>,
+    /// Number of shared parameters (the border of the reduced system).
+    n_shared: usize,
+    /// Offset of the first prior group's component.
+    prior_offset: usize,
+    /// Z and M^-1 of the last bordered solve.
+    border_solution: Option<border::BorderSolution>,
 }
 
 impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
@@ -270,6 +303,22 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             });
             control_offsets.push(at);
             at += components;
+        }
+        let prior_offset = at;
+        for p in &problem.shared_priors {
+            groups.push(GroupInfo {
+                kind: GroupKind::Other,
+                components: 1,
+                ap: p.ap,
+                rays: 0,
+            });
+        }
+        let n_shared = projector.shared_count();
+        if let Some(p) = problem.shared_priors.iter().find(|p| p.index >= n_shared) {
+            return Err(format!(
+                "a priori value for shared parameter {} of {n_shared}",
+                p.index
+            ));
         }
         let mut next = 0u32;
         let free: Vec<Option<u32>> = problem
@@ -425,12 +474,20 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             wy_buffer: Vec::new(),
             block_buffer: Vec::new(),
             vinv_buffer: Vec::new(),
+            n_shared,
+            prior_offset,
+            border_solution: None,
         })
     }
 
     /// The problem with the current estimate.
     pub fn problem(&self) -> &SchurProblem<B> {
         &self.problem
+    }
+
+    /// The camera model (with the adjusted shared parameters).
+    pub fn projector(&self) -> &P {
+        &self.projector
     }
 
     /// Consume the model, returning the problem with the adjusted values.
@@ -505,6 +562,47 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 out[at + 1] = c.given[1] - x[1];
             }
         }
+        if !self.problem.shared_priors.is_empty() {
+            let shared = self.projector.shared_values();
+            for (k, p) in self.problem.shared_priors.iter().enumerate() {
+                out[self.prior_offset + k] = p.value - shared[p.index];
+            }
+        }
+    }
+
+    /// Group index of the k-th prior.
+    fn prior_group(&self, k: usize) -> usize {
+        self.problem.observations.len() + self.problem.control.len() + k
+    }
+
+    /// Component offset of group g (image, control or prior).
+    fn offset_of(&self, g: usize) -> usize {
+        let n_obs = self.problem.observations.len();
+        let n_control = self.problem.control.len();
+        if g < n_obs {
+            2 * g
+        } else if g < n_obs + n_control {
+            self.control_offsets[g - n_obs]
+        } else {
+            self.prior_offset + (g - n_obs - n_control)
+        }
+    }
+
+    /// The failure of a singular reduced system, naming the image where it broke down.
+    fn singular_reduced(&self, e: super::reduced::NotPositiveDefinite) -> ModelFailure {
+        let which = e.index.and_then(|i| {
+            let f = (i / B) as u32;
+            self.free.iter().position(|&x| x == Some(f)).map(|image| {
+                format!(
+                    " (at the parameters of image '{}')",
+                    self.problem.image_names[image]
+                )
+            })
+        });
+        ModelFailure {
+            kind: Status::Singular,
+            message: format!("the reduced normal equations are singular{}: the datum or the geometry is insufficient", which.unwrap_or_default()),
+        }
     }
 
     fn weighted_ss(&self, weights: &[f64], v: &[f64]) -> f64 {
@@ -538,13 +636,21 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 weights[n_obs + k] * ss
             })
             .sum();
-        images + control
+        let first = n_obs + self.problem.control.len();
+        let priors: f64 = (0..self.problem.shared_priors.len())
+            .map(|k| {
+                let x = v[self.prior_offset + k];
+                weights[first + k] * x * x
+            })
+            .sum();
+        images + control + priors
     }
 
     /// One linear solve with Marquardt damping `lambda` (0: Gauss-Newton).
     fn solve_corrections(
         &mut self,
         evals: &[Eval<B>],
+        shared: &[SharedJacobian],
         weights: &[f64],
         v: &[f64],
         lambda: f64,
@@ -712,16 +818,30 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             .collect();
         let rhs: Vec<f64> = grads.iter().flat_map(|(_, r)| r.iter().copied()).collect();
         let t1 = Instant::now();
-        let x = self.solver.solve(&blocks, &rhs).map_err(|e| {
-            let which = e.index.and_then(|i| {
-                let f = (i / B) as u32;
-                self.free.iter().position(|&x| x == Some(f)).map(|image| format!(" (at the parameters of image '{}')", self.problem.image_names[image]))
-            });
-            ModelFailure {
-                kind: Status::Singular,
-                message: format!("the reduced normal equations are singular{}: the datum or the geometry is insufficient", which.unwrap_or_default()),
-            }
-        })?;
+        let border = (self.n_shared > 0)
+            .then(|| self.border_system(evals, shared, weights, v, lambda, &vinv, &bpt, &wy));
+        let (x, dg) = match &border {
+            None => (
+                self.solver
+                    .solve(&blocks, &rhs)
+                    .map_err(|e| self.singular_reduced(e))?,
+                Vec::new(),
+            ),
+            Some(system) => match border::solve_bordered(&mut self.solver, &blocks, &rhs, system) {
+                Ok((x, dg, solution)) => {
+                    self.border_solution = Some(solution);
+                    (x, dg)
+                }
+                Err(border::BorderFailure::Reduced(e)) => return Err(self.singular_reduced(e)),
+                Err(border::BorderFailure::Shared) => return Err(ModelFailure {
+                    kind: Status::Singular,
+                    message: format!(
+                        "the free camera parameters are not determined by the block ({}): estimate fewer, or give them a priori sigmas",
+                        self.projector.shared_names().join(", ")
+                    ),
+                }),
+            },
+        };
         let t2 = Instant::now();
         let dc: Vec<[f64; B]> = self
             .free
@@ -739,6 +859,21 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 }
                 let mut r = bpt[i];
                 let (s0, s1) = self.point_slots[i];
+                if !dg.is_empty() {
+                    // Hpg dg: each slot's image shift from the shared corrections.
+                    for s in s0..s1 {
+                        let sh = &shared[s];
+                        let w = slot_weight(s);
+                        let mut t = [0.0; 2];
+                        for (row, tr) in t.iter_mut().enumerate() {
+                            *tr = (0..sh.count).map(|a| sh.d[row][a] * dg[sh.start + a]).sum();
+                        }
+                        let e = &evals[s];
+                        for (c, rc) in r.iter_mut().enumerate() {
+                            *rc -= w * (e.jp[0][c] * t[0] + e.jp[1][c] * t[1]);
+                        }
+                    }
+                }
                 for s in s0..s1 {
                     let image = self.problem.observations[self.slot_obs[s] as usize].image as usize;
                     if self.free[image].is_none() {
@@ -775,6 +910,11 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 predicted += dp[i][a] * bpt[i][a] + lambda * vdiag[i][a] * dp[i][a] * dp[i][a];
             }
         }
+        if let Some(system) = &border {
+            for (a, &d) in dg.iter().enumerate() {
+                predicted += d * system.bg[a] + lambda * system.hdiag[a] * d * d;
+            }
+        }
         let t3 = Instant::now();
         self.timings.schur += (t1 - t0).as_secs_f64() + (t3 - t2).as_secs_f64();
         self.timings.factorization += (t2 - t1).as_secs_f64();
@@ -782,7 +922,12 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         self.wy_buffer = wy;
         self.block_buffer = blocks;
         self.vinv_buffer = vinv;
-        Ok(LinearStep { dc, dp, predicted })
+        Ok(LinearStep {
+            dc,
+            dp,
+            dg,
+            predicted,
+        })
     }
 }
 
@@ -840,7 +985,9 @@ impl<const B: usize, P: Projector<B>> Model for SchurModel<B, P> {
     }
 
     fn free_unknowns(&self) -> usize {
-        let u = B * self.solver.pattern().n + 3 * self.active.iter().filter(|&&a| a).count();
+        let u = B * self.solver.pattern().n
+            + 3 * self.active.iter().filter(|&&a| a).count()
+            + self.n_shared;
         u.saturating_sub(self.problem.gauge_freedom)
     }
 
@@ -861,6 +1008,8 @@ impl<const B: usize, P: Projector<B>> Model for SchurModel<B, P> {
         let t0 = Instant::now();
         // `residuals` holds those of the current estimate (the schedule keeps them current).
         let evals = self.evaluate_slots(&self.problem.params, &self.problem.points);
+        let shared = self.evaluate_shared(&self.problem.params, &self.problem.points);
+        let shared_before = self.projector.shared_values();
         self.timings.evaluation += t0.elapsed().as_secs_f64();
         let before = self.weighted_ss(weights, residuals);
         let resolved = self.resolved(p);
@@ -870,7 +1019,7 @@ impl<const B: usize, P: Projector<B>> Model for SchurModel<B, P> {
         };
         let mut trial = vec![0.0; residuals.len()];
         for attempt in 0..=self.max_retries {
-            let step = match self.solve_corrections(&evals, weights, residuals, lambda) {
+            let step = match self.solve_corrections(&evals, &shared, weights, residuals, lambda) {
                 Ok(step) => step,
                 // Without a datum the undamped system is singular (the gauge): damp more.
                 Err(_)
@@ -896,6 +1045,14 @@ impl<const B: usize, P: Projector<B>> Model for SchurModel<B, P> {
                 .map(|(x, d)| std::array::from_fn(|k| x[k] + d[k]))
                 .collect();
             let t = Instant::now();
+            if !step.dg.is_empty() {
+                let new_g: Vec<f64> = shared_before
+                    .iter()
+                    .zip(&step.dg)
+                    .map(|(g, d)| g + d)
+                    .collect();
+                self.projector.set_shared(&new_g);
+            }
             self.residuals_at(&new_c, &new_p, &mut trial);
             self.timings.evaluation += t.elapsed().as_secs_f64();
             let after = self.weighted_ss(weights, &trial);
@@ -930,6 +1087,9 @@ impl<const B: usize, P: Projector<B>> Model for SchurModel<B, P> {
                     damped: attempt > 0,
                     relative_decrease,
                 });
+            }
+            if self.n_shared > 0 {
+                self.projector.set_shared(&shared_before);
             }
             lambda = if lambda == 0.0 { 1e-4 } else { lambda * 10.0 };
         }

@@ -6,7 +6,7 @@
 
 use rayon::prelude::*;
 
-use super::{Eval, Projector, SchurModel};
+use super::{border, Eval, Projector, SchurModel};
 use crate::robust::{ModelFailure, Status};
 
 /// Cofactors (inverse normal-equation blocks; times sigma0^2: covariances) and redundancy.
@@ -16,6 +16,8 @@ pub struct Cofactors<const B: usize> {
     pub images: Vec<Option<[[f64; B]; B]>>,
     /// Q of each object point (3 x 3 row-major); NaN for points not observed.
     pub points: Vec<[f64; 9]>,
+    /// Q of the shared (camera) parameters, K x K row-major.
+    pub shared: Vec<f64>,
     /// Per group: the sum over its components of diag(Q_vv P).
     pub redundancy: Vec<f64>,
     /// Per group: the largest displacement of its object point caused by a bias of one unit
@@ -47,7 +49,8 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         let evals = self.evaluate_slots(&self.problem.params, &self.problem.points);
         let n_components = self.groups.iter().map(|g| g.components).sum();
         // The linear solve builds S, W^T, Y = W V^-1 and V^-1 for these weights.
-        self.solve_corrections(&evals, weights, &vec![0.0; n_components], 0.0)?;
+        let shared = self.evaluate_shared(&self.problem.params, &self.problem.points);
+        self.solve_corrections(&evals, &shared, weights, &vec![0.0; n_components], 0.0)?;
         let sinv = self
             .solver
             .inverse_blocks(&self.block_buffer)
@@ -58,7 +61,31 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             })?;
         let pattern = self.solver.pattern();
         let bb = B * B;
-        // Block (i, j) of S^-1 as a B x B array, from the upper-triangle storage.
+        let k_all = self.n_shared;
+        // With shared parameters: Q_cc = S^-1 + Z M^-1 Z^T, Q_cg = -Z M^-1, Q_gg = M^-1.
+        let empty = border::BorderSolution {
+            z: Vec::new(),
+            m_inv: Vec::new(),
+        };
+        let solution = match (&self.border_solution, k_all) {
+            (_, 0) => &empty,
+            (Some(s), _) => s,
+            (None, _) => {
+                return Err(ModelFailure {
+                    kind: Status::Singular,
+                    message: "no bordered solve to take the cofactors from".to_string(),
+                })
+            }
+        };
+        let (z, m_inv) = (&solution.z, &solution.m_inv);
+        let zm: Vec<Vec<f64>> = (0..k_all)
+            .map(|a| {
+                (0..pattern.n * B)
+                    .map(|i| (0..k_all).map(|b| z[b][i] * m_inv[b * k_all + a]).sum())
+                    .collect()
+            })
+            .collect();
+        // Block (i, j) of Q_cc as a B x B array, from the upper-triangle storage of S^-1.
         let block = |i: u32, j: u32| -> [[f64; B]; B] {
             let (row, col, transpose) = if i <= j { (i, j, false) } else { (j, i, true) };
             let col = col as usize;
@@ -68,16 +95,20 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                     .binary_search(&(row as usize))
                     .expect("images sharing a point share a block");
             let m = &sinv[k * bb..(k + 1) * bb];
+            let (i, j) = (i as usize * B, j as usize * B);
             std::array::from_fn(|r| {
                 std::array::from_fn(|c| {
-                    if transpose {
+                    let base = if transpose {
                         m[c * B + r]
                     } else {
                         m[r * B + c]
-                    }
+                    };
+                    base + (0..k_all).map(|a| zm[a][i + r] * z[a][j + c]).sum::<f64>()
                 })
             })
         };
+        // Q_cg rows of image f (B x K).
+        let qcg = |f: u32, r: usize, a: usize| -zm[a][f as usize * B + r];
         let n_obs = self.problem.observations.len();
         let wy = &self.wy_buffer;
         let vinv = &self.vinv_buffer;
@@ -95,8 +126,32 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 let image = |s: usize| {
                     self.free[self.problem.observations[self.slot_obs[s] as usize].image as usize]
                 };
-                // X_a = sum_b S^-1_{ab} Y_b (B x 3); Q_cp of slot a is -X_a.
+                let vi = &vinv[i];
+                // Yg = Hgp V^-1 (K x 3), from the shared Jacobians of the point's slots.
+                let mut yg = vec![[0.0; 3]; k_all];
+                if k_all > 0 {
+                    let mut hgp = vec![[0.0; 3]; k_all];
+                    for s in s0..s1 {
+                        let (sh, e) = (&shared[s], &evals[s]);
+                        let w = weights[self.slot_obs[s] as usize];
+                        for row in 0..2 {
+                            for a in 0..sh.count {
+                                for c in 0..3 {
+                                    hgp[sh.start + a][c] += w * sh.d[row][a] * e.jp[row][c];
+                                }
+                            }
+                        }
+                    }
+                    for (y, h) in yg.iter_mut().zip(&hgp) {
+                        for c in 0..3 {
+                            y[c] = h[0] * vi[c] + h[1] * vi[3 + c] + h[2] * vi[6 + c];
+                        }
+                    }
+                }
+                // X_a = sum_b Q_cc(ab) Y_b + Q_cg(a) Yg (B x 3); Q_cp of slot a is -X_a.
                 let mut x = vec![[[0.0; 3]; B]; s1 - s0];
+                // Xg = sum_b Q_gc(b) Y_b + Q_gg Yg (K x 3); Q_gp is -Xg.
+                let mut xg = vec![[0.0; 3]; k_all];
                 for a in s0..s1 {
                     let Some(fa) = image(a) else { continue };
                     for b in s0..s1 {
@@ -109,8 +164,26 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                             }
                         }
                     }
+                    let y = &wy[a].1;
+                    for g in 0..k_all {
+                        for r in 0..B {
+                            let q = qcg(fa, r, g);
+                            for c in 0..3 {
+                                x[a - s0][r][c] += q * yg[g][c];
+                                xg[g][c] += q * y[r][c];
+                            }
+                        }
+                    }
                 }
-                let mut q = vinv[i];
+                for g in 0..k_all {
+                    for h in 0..k_all {
+                        let q = m_inv[g * k_all + h];
+                        for c in 0..3 {
+                            xg[g][c] += q * yg[h][c];
+                        }
+                    }
+                }
+                let mut q = *vi;
                 for a in s0..s1 {
                     if image(a).is_none() {
                         continue;
@@ -122,16 +195,25 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                         }
                     }
                 }
+                for g in 0..k_all {
+                    for r in 0..3 {
+                        for c in 0..3 {
+                            q[r * 3 + c] += yg[g][r] * xg[g][c];
+                        }
+                    }
+                }
                 let slots = (s0..s1)
                     .map(|a| {
                         let e: &Eval<B> = &evals[a];
+                        let sh = shared.get(a);
                         let w = weights[self.slot_obs[a] as usize];
-                        let qcc = image(a).map(|f| block(f, f));
+                        let fa = image(a);
+                        let qcc = fa.map(|f| block(f, f));
                         let mut trace = 0.0;
                         let mut influence: f64 = 0.0;
                         for row in 0..2 {
                             let (jc, jp) = (&e.jc[row], &e.jp[row]);
-                            // Q_pc jc + Q_pp jp: the point's response to this component.
+                            // Q_pc jc + Q_pp jp + Q_pg jg: the point's response to this component.
                             let mut g = [0.0; 3];
                             for c in 0..3 {
                                 g[c] = (0..3).map(|k| q[c * 3 + k] * jp[k]).sum::<f64>();
@@ -147,6 +229,26 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                                 trace += 2.0 * (0..3).map(|c| cross[c] * jp[c]).sum::<f64>();
                                 for r in 0..B {
                                     trace += jc[r] * (0..B).map(|k| qcc[r][k] * jc[k]).sum::<f64>();
+                                }
+                            }
+                            if let Some(sh) = sh.filter(|sh| sh.count > 0) {
+                                let jg = |t: usize| sh.d[row][t];
+                                for t in 0..sh.count {
+                                    let gt = sh.start + t;
+                                    // jg Q_gg jg, jg Q_gp jp (twice), jc Q_cg jg (twice).
+                                    for u in 0..sh.count {
+                                        trace += jg(t) * m_inv[gt * k_all + sh.start + u] * jg(u);
+                                    }
+                                    let qgp_jp: f64 = (0..3).map(|c| -xg[gt][c] * jp[c]).sum();
+                                    trace += 2.0 * jg(t) * qgp_jp;
+                                    if let Some(f) = fa {
+                                        let jc_qcg: f64 =
+                                            (0..B).map(|r| jc[r] * qcg(f, r, gt)).sum();
+                                        trace += 2.0 * jc_qcg * jg(t);
+                                    }
+                                    for c in 0..3 {
+                                        g[c] -= xg[gt][c] * jg(t);
+                                    }
                                 }
                             }
                             let norm = w * (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
@@ -194,10 +296,15 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 point_influence[n_obs + cg as usize] = g;
             }
         }
+        for (k, prior) in self.problem.shared_priors.iter().enumerate() {
+            let g = self.prior_group(k);
+            redundancy[g] = 1.0 - weights[g] * m_inv[prior.index * k_all + prior.index];
+        }
         let images = self.free.iter().map(|f| f.map(|f| block(f, f))).collect();
         Ok(Cofactors {
             images,
             points: parts.into_iter().map(|p| p.q).collect(),
+            shared: m_inv.clone(),
             redundancy,
             point_influence,
         })
@@ -209,16 +316,22 @@ mod tests {
     use faer::linalg::solvers::DenseSolveCore;
     use faer::{Mat, Side};
 
-    use super::super::{Observation, PointControl, SchurProblem, StepRule};
+    use super::super::{
+        Observation, PointControl, SchurProblem, SharedJacobian, SharedPrior, StepRule,
+    };
     use super::*;
-    use crate::geometry::FrameCamera;
-    use crate::robust::Options;
+    use crate::geometry::{Calibration, FrameCamera};
+    use crate::robust::{Model, Options};
 
-    struct Frame(FrameCamera);
+    /// One calibrated camera for all images; `free` of its parameters are shared unknowns.
+    struct Calibrated {
+        cal: Calibration,
+        free: Vec<usize>,
+    }
 
-    impl Projector<6> for Frame {
+    impl Projector<6> for Calibrated {
         fn project(&self, _: usize, params: &[f64; 6], point: &[f64; 3]) -> [f64; 2] {
-            self.0.project(params, point)
+            self.cal.project(params, point)
         }
         fn project_with_jacobians(
             &self,
@@ -226,17 +339,58 @@ mod tests {
             params: &[f64; 6],
             point: &[f64; 3],
         ) -> ([f64; 2], [[f64; 6]; 2], [[f64; 3]; 2]) {
-            let p = self.0.project_with_jacobians(params, point);
+            let p = self.cal.project_with_jacobians(params, point).projection;
             (p.xy, p.d_orientation, p.d_point)
         }
         fn centre(&self, params: &[f64; 6]) -> [f64; 3] {
             [params[0], params[1], params[2]]
         }
+        fn shared_count(&self) -> usize {
+            self.free.len()
+        }
+        fn shared_values(&self) -> Vec<f64> {
+            self.free.iter().map(|&k| self.cal.values[k]).collect()
+        }
+        fn set_shared(&mut self, values: &[f64]) {
+            for (&k, &v) in self.free.iter().zip(values) {
+                self.cal.values[k] = v;
+            }
+        }
+        fn shared_jacobian(&self, _: usize, params: &[f64; 6], point: &[f64; 3]) -> SharedJacobian {
+            let p = self.cal.project_with_jacobians(params, point);
+            let mut out = SharedJacobian {
+                start: 0,
+                count: self.free.len(),
+                ..SharedJacobian::NONE
+            };
+            for (a, &k) in self.free.iter().enumerate() {
+                out.d[0][a] = p.d_camera[0][k];
+                out.d[1][a] = p.d_camera[1][k];
+            }
+            out
+        }
     }
 
-    /// Four images over nine points, the first image fixed, control on three points; the
-    /// observations are perturbed so that the estimate is not exact.
-    fn block() -> SchurProblem<6> {
+    fn camera(distortion: bool, free: &[usize]) -> Calibrated {
+        let mut cal = Calibration::new(FrameCamera {
+            principal_distance: 150.0,
+            x0: 0.0,
+            y0: 0.0,
+        });
+        if distortion {
+            cal.values[3] = 3e-6;
+            cal.values[4] = -2e-10;
+            cal.values[6] = 2e-6;
+        }
+        Calibrated {
+            cal,
+            free: free.to_vec(),
+        }
+    }
+
+    /// Four images over nine points, the first image fixed, control on three points; with
+    /// `perturb` the observations are perturbed so that the estimate is not exact.
+    fn block(projector: &Calibrated, perturb: bool) -> SchurProblem<6> {
         let params = vec![
             [0.0, 0.0, 1000.0, 0.01, -0.02, 0.03],
             [600.0, 10.0, 1010.0, -0.02, 0.01, 0.0],
@@ -249,19 +403,18 @@ mod tests {
                 points.push([i as f64 * 300.0, j as f64 * 300.0, (i * j) as f64 * 7.0]);
             }
         }
-        let camera = Frame(FrameCamera {
-            principal_distance: 150.0,
-            x0: 0.0,
-            y0: 0.0,
-        });
         let mut observations = Vec::new();
         for (im, p) in params.iter().enumerate() {
             for (k, x) in points.iter().enumerate() {
                 if (im + k) % 4 == 3 {
                     continue;
                 }
-                let xy = camera.project(im, p, x);
-                let e = 0.003 * (((im * 7 + k * 3) % 5) as f64 - 2.0);
+                let xy = projector.project(im, p, x);
+                let e = if perturb {
+                    0.003 * (((im * 7 + k * 3) % 5) as f64 - 2.0)
+                } else {
+                    0.0
+                };
                 observations.push(Observation {
                     image: im as u32,
                     point: k as u32,
@@ -270,21 +423,29 @@ mod tests {
                 });
             }
         }
-        let control = [(0, false), (0, true), (8, false), (8, true), (2, true)]
-            .iter()
-            .map(|&(k, z)| PointControl {
-                point: k,
-                z,
-                given: points[k as usize],
-                ap: 0.8,
-            })
-            .collect();
+        let control = [
+            (0, false),
+            (0, true),
+            (8, false),
+            (8, true),
+            (2, true),
+            (6, true),
+        ]
+        .iter()
+        .map(|&(k, z)| PointControl {
+            point: k,
+            z,
+            given: points[k as usize],
+            ap: 0.8,
+        })
+        .collect();
         SchurProblem {
             params,
             fixed: vec![true, false, false, false],
             points,
             observations,
             control,
+            shared_priors: Vec::new(),
             sigma_ref: 0.005,
             length_scale: Some(1000.0),
             gauge_freedom: 0,
@@ -293,16 +454,22 @@ mod tests {
         }
     }
 
-    #[test]
-    fn cofactors_equal_the_dense_inverse_of_the_whole_system() {
-        let problem = block();
+    /// Compare every cofactor block and redundancy number with the dense inverse of the whole
+    /// normal matrix (unknowns: 3 free images, 9 points, then the shared parameters).
+    fn check_against_dense(free: &[usize], priors: bool) {
+        let projector = camera(true, free);
+        let mut problem = block(&projector, true);
+        if priors {
+            problem.shared_priors = vec![SharedPrior {
+                index: 0,
+                value: 0.0,
+                ap: 2.0,
+            }];
+        }
+        let k_all = free.len();
         let mut model = SchurModel::new(
             problem.clone(),
-            Frame(FrameCamera {
-                principal_distance: 150.0,
-                x0: 0.0,
-                y0: 0.0,
-            }),
+            projector,
             &Options::default(),
             StepRule::GaussNewton,
         )
@@ -310,26 +477,35 @@ mod tests {
         let weights: Vec<f64> = model.groups.iter().map(|g| g.ap * 1.3).collect();
         let cof = model.cofactors(&weights).unwrap();
 
-        // The whole design matrix: 3 free images (6 each), then 9 points (3 each).
         let (nc, np) = (18, 27);
+        let nu = nc + np + k_all;
         let n_obs = problem.observations.len();
-        let rows = 2 * n_obs + 2 * 2 + 3;
-        let mut a = Mat::<f64>::zeros(rows, nc + np);
+        let rows = 2 * n_obs + 2 * 2 + 4 + problem.shared_priors.len();
+        let mut a = Mat::<f64>::zeros(rows, nu);
         let mut w = vec![0.0; rows];
         for (k, o) in problem.observations.iter().enumerate() {
+            let (image, point) = (o.image as usize, o.point as usize);
             let (_, jc, jp) = model.projector.project_with_jacobians(
-                o.image as usize,
-                &problem.params[o.image as usize],
-                &problem.points[o.point as usize],
+                image,
+                &problem.params[image],
+                &problem.points[point],
+            );
+            let jg = model.projector.shared_jacobian(
+                image,
+                &problem.params[image],
+                &problem.points[point],
             );
             for r in 0..2 {
-                if o.image > 0 {
+                if image > 0 {
                     for c in 0..6 {
-                        a[(2 * k + r, (o.image as usize - 1) * 6 + c)] = jc[r][c];
+                        a[(2 * k + r, (image - 1) * 6 + c)] = jc[r][c];
                     }
                 }
                 for c in 0..3 {
-                    a[(2 * k + r, nc + o.point as usize * 3 + c)] = jp[r][c];
+                    a[(2 * k + r, nc + point * 3 + c)] = jp[r][c];
+                }
+                for t in 0..k_all {
+                    a[(2 * k + r, nc + np + t)] = jg.d[r][t];
                 }
                 w[2 * k + r] = weights[k];
             }
@@ -343,20 +519,29 @@ mod tests {
                 row += 1;
             }
         }
-        let mut n = Mat::<f64>::zeros(nc + np, nc + np);
-        for i in 0..nc + np {
-            for j in 0..nc + np {
+        for (k, prior) in problem.shared_priors.iter().enumerate() {
+            a[(row, nc + np + prior.index)] = 1.0;
+            w[row] = weights[n_obs + problem.control.len() + k];
+            row += 1;
+        }
+        let mut n = Mat::<f64>::zeros(nu, nu);
+        for i in 0..nu {
+            for j in 0..nu {
                 n[(i, j)] = (0..rows).map(|r| a[(r, i)] * w[r] * a[(r, j)]).sum::<f64>();
             }
         }
         let q = n.llt(Side::Lower).unwrap().inverse();
-        let close = |x: f64, y: f64| (x - y).abs() <= 1e-8 * (1.0 + y.abs());
+        let close = |x: f64, y: f64, scale: f64| (x - y).abs() <= 1e-7 * (scale + y.abs());
         for im in 1..4 {
             let qi = cof.images[im].unwrap();
             for r in 0..6 {
                 for c in 0..6 {
                     let want = q[((im - 1) * 6 + r, (im - 1) * 6 + c)];
-                    assert!(close(qi[r][c], want), "image {im} ({r},{c})");
+                    assert!(
+                        close(qi[r][c], want, 1e-9),
+                        "image {im} ({r},{c}): {} vs {want}",
+                        qi[r][c]
+                    );
                 }
             }
         }
@@ -365,14 +550,23 @@ mod tests {
             for r in 0..3 {
                 for c in 0..3 {
                     let want = q[(nc + p * 3 + r, nc + p * 3 + c)];
-                    assert!(close(cof.points[p][r * 3 + c], want), "point {p}");
+                    assert!(close(cof.points[p][r * 3 + c], want, 1e-6), "point {p}");
                 }
+            }
+        }
+        for s in 0..k_all {
+            for t in 0..k_all {
+                let want = q[(nc + np + s, nc + np + t)];
+                assert!(
+                    close(cof.shared[s * k_all + t], want, 0.0),
+                    "shared ({s},{t})"
+                );
             }
         }
         // Redundancy numbers: diag(I - A Q A^T P), summed per group; they add up to n - u.
         let aq = &a * &q;
         let redundancy_row =
-            |r: usize| 1.0 - w[r] * (0..nc + np).map(|j| aq[(r, j)] * a[(r, j)]).sum::<f64>();
+            |r: usize| 1.0 - w[r] * (0..nu).map(|j| aq[(r, j)] * a[(r, j)]).sum::<f64>();
         let mut expected = Vec::new();
         for k in 0..n_obs {
             expected.push(redundancy_row(2 * k) + redundancy_row(2 * k + 1));
@@ -383,12 +577,16 @@ mod tests {
             expected.push((row..row + m).map(redundancy_row).sum());
             row += m;
         }
+        for _ in &problem.shared_priors {
+            expected.push(redundancy_row(row));
+            row += 1;
+        }
         for (g, (&got, &want)) in cof.redundancy.iter().zip(&expected).enumerate() {
-            assert!((got - want).abs() < 1e-9, "group {g}: {got} vs {want}");
-            assert!(got > -1e-12 && got <= model.groups[g].components as f64 + 1e-12);
+            assert!((got - want).abs() < 1e-8, "group {g}: {got} vs {want}");
+            assert!(got > -1e-9 && got <= model.groups[g].components as f64 + 1e-9);
         }
         let total: f64 = cof.redundancy.iter().sum();
-        assert!((total - (rows - nc - np) as f64).abs() < 1e-8, "{total}");
+        assert!((total - (rows - nu) as f64).abs() < 1e-7, "{total}");
         // Influence: the point displacement per unit bias, Q A^T P e_r restricted to the point.
         for k in 0..n_obs {
             let p = problem.observations[k].point as usize;
@@ -401,23 +599,58 @@ mod tests {
                         .sqrt()
                 })
                 .fold(0.0, f64::max);
-            assert!(close(cof.point_influence[k], want), "influence {k}");
+            assert!(close(cof.point_influence[k], want, 1e-9), "influence {k}");
         }
     }
 
     #[test]
+    fn cofactors_equal_the_dense_inverse_of_the_whole_system() {
+        check_against_dense(&[], false);
+    }
+
+    #[test]
+    fn cofactors_with_free_camera_parameters_equal_the_dense_inverse() {
+        // principal distance, K1, K2, P1, with and without an a priori sigma on the first.
+        check_against_dense(&[0, 3, 4, 6], false);
+        check_against_dense(&[0, 3, 4, 6], true);
+    }
+
+    #[test]
+    fn free_distortion_is_recovered_from_exact_observations() {
+        let truth = camera(true, &[3, 4, 6]);
+        let problem = block(&truth, false);
+        let start = camera(false, &[3, 4, 6]);
+        let mut model =
+            SchurModel::new(problem, start, &Options::default(), StepRule::GaussNewton).unwrap();
+        let mut v = vec![0.0; model.groups.iter().map(|g| g.components).sum()];
+        model.residuals(&mut v);
+        let weights: Vec<f64> = model.groups.iter().map(|g| g.ap).collect();
+        let ones = vec![1.0; weights.len()];
+        for _ in 0..6 {
+            model.step(&weights, &ones, &mut v).unwrap();
+        }
+        let got = model.projector.shared_values();
+        for (k, &want) in [3usize, 4, 6].iter().zip(&[3e-6, -2e-10, 2e-6]) {
+            let g = got[[3usize, 4, 6].iter().position(|x| x == k).unwrap()];
+            assert!((g - want).abs() < 1e-6 * want.abs(), "{k}: {g} vs {want}");
+        }
+        assert!(v.iter().all(|x| x.abs() < 1e-9), "residuals remain");
+    }
+
+    #[test]
     fn gauge_freedom_is_refused() {
-        let mut problem = block();
+        let projector = camera(false, &[]);
+        let mut problem = block(&projector, true);
         problem.gauge_freedom = 7;
         problem.control.clear();
         problem.fixed = vec![false; 4];
-        let camera = Frame(FrameCamera {
-            principal_distance: 150.0,
-            x0: 0.0,
-            y0: 0.0,
-        });
-        let mut model =
-            SchurModel::new(problem, camera, &Options::default(), StepRule::GaussNewton).unwrap();
+        let mut model = SchurModel::new(
+            problem,
+            projector,
+            &Options::default(),
+            StepRule::GaussNewton,
+        )
+        .unwrap();
         let weights: Vec<f64> = model.groups.iter().map(|g| g.ap).collect();
         let err = model.cofactors(&weights).unwrap_err();
         assert_eq!(err.kind, Status::Singular);

@@ -1,0 +1,267 @@
+//! Parameters shared between images (the free camera parameters of self-calibration) as a
+//! border of the reduced system: with the points eliminated,
+//! [S Scg; Sgc Sgg] [dc; dg] = [rc; rg] is solved with one factorisation of S (K + 1
+//! right-hand sides) and a dense K x K system M = Sgg - Sgc S^-1 Scg.
+
+use faer::linalg::solvers::{DenseSolveCore, Solve};
+use faer::{Mat, Side};
+
+use super::super::reduced::{NotPositiveDefinite, ReducedSolver};
+use super::{Eval, Projector, SchurModel};
+
+/// The most shared parameters one observation depends on.
+pub const MAX_SHARED: usize = crate::geometry::PARAMETERS;
+
+/// The shared parameters an observation depends on (`start..start + count`) and the Jacobian
+/// of its two image coordinates with respect to them.
+#[derive(Debug, Clone, Copy)]
+pub struct SharedJacobian {
+    /// First shared index.
+    pub start: usize,
+    /// Number of shared parameters (contiguous).
+    pub count: usize,
+    /// d(x, y) / d(shared); the first `count` columns are used.
+    pub d: [[f64; MAX_SHARED]; 2],
+}
+
+impl SharedJacobian {
+    /// No shared parameters.
+    pub const NONE: SharedJacobian = SharedJacobian {
+        start: 0,
+        count: 0,
+        d: [[0.0; MAX_SHARED]; 2],
+    };
+}
+
+/// An a priori value of a shared parameter, a weighted observation of it (one group).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SharedPrior {
+    /// Index of the shared parameter.
+    pub index: usize,
+    /// The a priori value.
+    pub value: f64,
+    /// A priori weight of the group.
+    pub ap: f64,
+}
+
+/// The border after the points are eliminated.
+pub(super) struct BorderSystem {
+    /// Scg, one column (length: reduced unknowns) per shared parameter.
+    scg: Vec<Vec<f64>>,
+    /// Sgg (damped), K x K row-major.
+    sgg: Vec<f64>,
+    /// Reduced right-hand side of the shared parameters.
+    rg: Vec<f64>,
+    /// Gradient of the shared parameters (for the predicted decrease).
+    pub bg: Vec<f64>,
+    /// Undamped diagonal of Hgg.
+    pub hdiag: Vec<f64>,
+}
+
+/// What the cofactors need from the last bordered solve.
+pub(super) struct BorderSolution {
+    /// Z = S^-1 Scg, one column per shared parameter.
+    pub z: Vec<Vec<f64>>,
+    /// M^-1 = the cofactor block of the shared parameters, K x K row-major.
+    pub m_inv: Vec<f64>,
+}
+
+type SlotProducts<const B: usize> = [([[f64; B]; 3], [[f64; 3]; B])];
+
+impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
+    /// The shared Jacobian of every slot.
+    pub(super) fn evaluate_shared(
+        &self,
+        params: &[[f64; B]],
+        points: &[[f64; 3]],
+    ) -> Vec<SharedJacobian> {
+        if self.n_shared == 0 {
+            return Vec::new();
+        }
+        let obs = &self.problem.observations;
+        self.slot_obs
+            .iter()
+            .map(|&k| {
+                let o = &obs[k as usize];
+                self.projector.shared_jacobian(
+                    o.image as usize,
+                    &params[o.image as usize],
+                    &points[o.point as usize],
+                )
+            })
+            .collect()
+    }
+
+    /// Hgg, Hcg and Hpg accumulated, the points eliminated; sequential and in a fixed order.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn border_system(
+        &self,
+        evals: &[Eval<B>],
+        shared: &[SharedJacobian],
+        weights: &[f64],
+        v: &[f64],
+        lambda: f64,
+        vinv: &[[f64; 9]],
+        bpt: &[[f64; 3]],
+        wy: &SlotProducts<B>,
+    ) -> BorderSystem {
+        let k_all = self.n_shared;
+        let n_red = self.solver.pattern().n * B;
+        let mut scg = vec![vec![0.0; n_red]; k_all];
+        let mut hgg = vec![0.0; k_all * k_all];
+        let mut corr = vec![0.0; k_all * k_all];
+        let mut bg = vec![0.0; k_all];
+        let mut rcorr = vec![0.0; k_all];
+        let mut hpg = vec![[0.0; 3]; k_all];
+        let mut touched: Vec<usize> = Vec::new();
+        let mut mark = vec![false; k_all];
+        for i in 0..self.problem.points.len() {
+            if !self.active[i] {
+                continue;
+            }
+            let (s0, s1) = self.point_slots[i];
+            for s in s0..s1 {
+                let (e, sh) = (&evals[s], &shared[s]);
+                let w = weights[self.slot_obs[s] as usize];
+                let image = self.problem.observations[self.slot_obs[s] as usize].image as usize;
+                let free = self.free[image];
+                for row in 0..2 {
+                    for a in 0..sh.count {
+                        let ga = w * sh.d[row][a];
+                        let ia = sh.start + a;
+                        bg[ia] += ga * e.v[row];
+                        for b in 0..sh.count {
+                            hgg[ia * k_all + sh.start + b] += ga * sh.d[row][b];
+                        }
+                        for c in 0..3 {
+                            hpg[ia][c] += ga * e.jp[row][c];
+                        }
+                        if let Some(f) = free {
+                            let col = &mut scg[ia][f as usize * B..(f as usize + 1) * B];
+                            for (r, x) in col.iter_mut().enumerate() {
+                                *x += ga * e.jc[row][r];
+                            }
+                        }
+                    }
+                }
+                for a in sh.start..sh.start + sh.count {
+                    if !mark[a] {
+                        mark[a] = true;
+                        touched.push(a);
+                    }
+                }
+            }
+            touched.sort_unstable();
+            let vi = &vinv[i];
+            for &a in &touched {
+                let h = hpg[a];
+                // Yg = Hgp V^-1 (a row of K x 3).
+                let t = [
+                    h[0] * vi[0] + h[1] * vi[3] + h[2] * vi[6],
+                    h[0] * vi[1] + h[1] * vi[4] + h[2] * vi[7],
+                    h[0] * vi[2] + h[1] * vi[5] + h[2] * vi[8],
+                ];
+                rcorr[a] += t[0] * bpt[i][0] + t[1] * bpt[i][1] + t[2] * bpt[i][2];
+                for &b in &touched {
+                    let hb = hpg[b];
+                    corr[a * k_all + b] += t[0] * hb[0] + t[1] * hb[1] + t[2] * hb[2];
+                }
+                for s in s0..s1 {
+                    let image = self.problem.observations[self.slot_obs[s] as usize].image;
+                    let Some(f) = self.free[image as usize] else {
+                        continue;
+                    };
+                    let y = &wy[s].1;
+                    let col = &mut scg[a][f as usize * B..(f as usize + 1) * B];
+                    for (r, x) in col.iter_mut().enumerate() {
+                        *x -= y[r][0] * h[0] + y[r][1] * h[1] + y[r][2] * h[2];
+                    }
+                }
+            }
+            for &a in &touched {
+                hpg[a] = [0.0; 3];
+                mark[a] = false;
+            }
+            touched.clear();
+        }
+        for (k, prior) in self.problem.shared_priors.iter().enumerate() {
+            let g = self.prior_group(k);
+            let w = weights[g];
+            hgg[prior.index * k_all + prior.index] += w;
+            bg[prior.index] += w * v[self.offset_of(g)];
+        }
+        let hdiag: Vec<f64> = (0..k_all).map(|a| hgg[a * k_all + a]).collect();
+        let mut sgg = hgg;
+        for a in 0..k_all {
+            sgg[a * k_all + a] += lambda * hdiag[a];
+        }
+        for (x, c) in sgg.iter_mut().zip(&corr) {
+            *x -= c;
+        }
+        let rg = bg.iter().zip(&rcorr).map(|(b, c)| b - c).collect();
+        BorderSystem {
+            scg,
+            sgg,
+            rg,
+            bg,
+            hdiag,
+        }
+    }
+}
+
+/// Why the bordered system could not be solved.
+pub(super) enum BorderFailure {
+    /// The reduced system of the images.
+    Reduced(NotPositiveDefinite),
+    /// The system of the shared parameters (they are not determined).
+    Shared,
+}
+
+/// Solve the bordered system: the corrections of the free images (flat) and of the shared
+/// parameters, with Z and M^-1 for the cofactors.
+pub(super) fn solve_bordered(
+    solver: &mut ReducedSolver,
+    blocks: &[f64],
+    rhs: &[f64],
+    border: &BorderSystem,
+) -> Result<(Vec<f64>, Vec<f64>, BorderSolution), BorderFailure> {
+    let k_all = border.rg.len();
+    let mut columns: Vec<&[f64]> = vec![rhs];
+    columns.extend(border.scg.iter().map(|c| c.as_slice()));
+    let mut solved = solver
+        .solve_many(blocks, &columns)
+        .map_err(BorderFailure::Reduced)?;
+    let x0 = solved.remove(0);
+    let z = solved;
+    let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
+    let mut m = Mat::<f64>::zeros(k_all, k_all);
+    let mut rhs_g = Mat::<f64>::zeros(k_all, 1);
+    for a in 0..k_all {
+        for b in 0..k_all {
+            m[(a, b)] = border.sgg[a * k_all + b] - dot(&border.scg[a], &z[b]);
+        }
+        rhs_g[(a, 0)] = border.rg[a] - dot(&border.scg[a], &x0);
+    }
+    // Symmetrise against rounding before the Cholesky factorisation.
+    for a in 0..k_all {
+        for b in 0..a {
+            let mean = 0.5 * (m[(a, b)] + m[(b, a)]);
+            m[(a, b)] = mean;
+            m[(b, a)] = mean;
+        }
+    }
+    let llt = m.llt(Side::Lower).map_err(|_| BorderFailure::Shared)?;
+    llt.solve_in_place(rhs_g.as_mut());
+    let dg: Vec<f64> = (0..k_all).map(|a| rhs_g[(a, 0)]).collect();
+    let mut dc = x0;
+    for (b, zb) in z.iter().enumerate() {
+        for (x, zi) in dc.iter_mut().zip(zb) {
+            *x -= zi * dg[b];
+        }
+    }
+    let inv = llt.inverse();
+    let m_inv = (0..k_all * k_all)
+        .map(|i| inv[(i / k_all, i % k_all)])
+        .collect();
+    Ok((dc, dg, BorderSolution { z, m_inv }))
+}
