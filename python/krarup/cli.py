@@ -54,7 +54,12 @@ def _summary(result: krarup.Result, out: Path | None, limit: int = 20) -> None:
         print(f"message: {result.message}")
     print(f"gross errors: {len(gross)}   unresolved points: {len(result.unresolved)}")
     for g in gross[:limit]:
-        where = f"image {g['image']} point {g['point']}" if g["image"] else f"point {g['point']}"
+        if g["kind"] == "camera":
+            where = f"camera {g['image']} {g['point']}"
+        elif g["image"]:
+            where = f"image {g['image']} point {g['point']}"
+        else:
+            where = f"point {g['point']}"
         print(f"  {g['kind']:<11} {where:<28} u = {g['u']:9.2f}   p = {g['p']:.2e}")
     if len(gross) > limit:
         print(f"  ... and {len(gross) - limit} more (see gross_errors.csv)")
@@ -85,6 +90,10 @@ def _run_adjust(project_path, out, method, settings, threads, quiet, export=None
     if export is not None:
         result.export(export)
     _summary(result, out)
+    for e in result.cameras:
+        print(f"camera {e['camera']} {e['parameter']}: {e['value']:.6g} +- {e['sd']:.2g}")
+    for w in result.warnings:
+        print(f"warning: {w}", file=sys.stderr)
     if result.precision is not None:
         pr = result.precision
         if pr["computed"]:

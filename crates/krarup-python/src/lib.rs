@@ -351,6 +351,26 @@ impl PyResult_ {
         }
         Ok(d)
     }
+    /// Estimated camera parameters (self-calibration): a list of dicts with `camera`,
+    /// `parameter`, `value`, `sd`.
+    #[getter]
+    fn cameras<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyList>> {
+        let list = PyList::empty(py);
+        for e in &self.outcome.shared {
+            let d = PyDict::new(py);
+            d.set_item("camera", &e.camera)?;
+            d.set_item("parameter", &e.parameter)?;
+            d.set_item("value", e.value)?;
+            d.set_item("sd", e.sd)?;
+            list.append(d)?;
+        }
+        Ok(list)
+    }
+    /// Warnings about the result (correlated camera parameters).
+    #[getter]
+    fn warnings(&self) -> Vec<String> {
+        self.outcome.warnings.clone()
+    }
     /// Precision and reliability (option `precision`): None when not asked for; otherwise a
     /// dict with `computed`, and either `message` or `redundancy_sum`, `seconds` and, per
     /// group, `redundancy`, `w`, `tau`, `mdb`, `mdb_effect`.

@@ -187,6 +187,7 @@ pub fn write_results(
         };
         summary.insert("precision".into(), value);
     }
+    summary.insert("warnings".into(), json!(outcome.warnings));
     for (k, v) in &ctx.extra {
         summary.insert(k.clone(), v.clone());
     }
@@ -276,8 +277,19 @@ pub fn write_results(
         );
     }
 
+    let mut cameras = String::from("camera,parameter,value,sd\n");
+    for e in &outcome.shared {
+        let _ = writeln!(
+            cameras,
+            "{},{},{},{}",
+            csv_field(&e.camera),
+            e.parameter,
+            num(e.value),
+            num(e.sd)
+        );
+    }
     let with_reliability = outcome.precision().is_some();
-    let files = [
+    let mut files = vec![
         ("summary.json", summary_text),
         ("observations.csv", observations_csv(&all, with_reliability)),
         (
@@ -288,6 +300,9 @@ pub fn write_results(
         ("points.csv", points),
         ("check_points.csv", checks),
     ];
+    if !outcome.shared.is_empty() {
+        files.push(("cameras.csv", cameras));
+    }
     write_all(dir, &files, ctx.inputs)
 }
 

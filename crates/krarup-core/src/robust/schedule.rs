@@ -16,6 +16,8 @@ pub enum GroupKind {
     ControlXy,
     /// Height control (Z).
     ControlZ,
+    /// An a priori value of a camera parameter (self-calibration).
+    Camera,
     /// Any other observation (networks, orientations).
     Other,
 }
@@ -27,6 +29,7 @@ impl GroupKind {
             GroupKind::Image => "image",
             GroupKind::ControlXy => "control_xy",
             GroupKind::ControlZ => "control_z",
+            GroupKind::Camera => "camera",
             GroupKind::Other => "other",
         }
     }

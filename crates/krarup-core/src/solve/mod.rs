@@ -15,7 +15,7 @@ pub use schur::{
 
 mod outcome;
 
-pub use outcome::{Outcome, Scene};
+pub use outcome::{Outcome, Precision, Scene, SharedEstimate};
 
 use crate::geometry::{bal_centre, bal_project, bal_project_with_jacobians};
 use crate::io::BalProblem;

@@ -2,6 +2,7 @@
 //! scene, and the tables the results folder and the bindings read.
 
 use super::schur::{Projector, SchurModel, Timings};
+use crate::geometry::PARAMETER_NAMES;
 use crate::io::{BalProblem, ColmapModel};
 use crate::problem::Block;
 use std::time::Instant;
@@ -45,6 +46,66 @@ pub struct Outcome {
     /// Standard deviations and reliability, when the option `precision` asked for them; the
     /// error says why they could not be computed.
     pub precision: Option<Result<Precision, String>>,
+    /// The estimated camera parameters (self-calibration), in the order of the border.
+    pub shared: Vec<SharedEstimate>,
+    /// Warnings about the result (high correlations of camera parameters).
+    pub warnings: Vec<String>,
+}
+
+/// One estimated camera parameter.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SharedEstimate {
+    /// The camera's identifier.
+    pub camera: String,
+    /// The parameter's name.
+    pub parameter: String,
+    /// The adjusted value.
+    pub value: f64,
+    /// Its standard deviation, sigma0 sqrt(Q) (NaN if the run failed).
+    pub sd: f64,
+}
+
+/// Correlations of shared parameters above this are reported.
+const CORRELATION_WARNING: f64 = 0.95;
+
+fn shared_estimates<const B: usize, P: Projector<B>>(
+    model: &SchurModel<B, P>,
+    sigma0: f64,
+) -> (Vec<SharedEstimate>, Vec<String>) {
+    let names = model.projector().shared_names();
+    let values = model.projector().shared_values();
+    let k = names.len();
+    let q = model.shared_cofactors();
+    let sd = |a: usize| q.map_or(f64::NAN, |q| sigma0 * q[a * k + a].sqrt());
+    let estimates = names
+        .iter()
+        .zip(&values)
+        .enumerate()
+        .map(|(a, (name, &value))| {
+            let (camera, parameter) = name.rsplit_once('.').unwrap_or(("", name));
+            SharedEstimate {
+                camera: camera.to_string(),
+                parameter: parameter.to_string(),
+                value,
+                sd: sd(a),
+            }
+        })
+        .collect();
+    let mut warnings = Vec::new();
+    if let Some(q) = q {
+        for a in 0..k {
+            for b in 0..a {
+                let r = q[a * k + b] / (q[a * k + a] * q[b * k + b]).sqrt();
+                if r.abs() > CORRELATION_WARNING {
+                    warnings.push(format!(
+                        "camera parameters {} and {} are correlated by {r:.3}: the block does not separate them; estimate fewer or give a priori sigmas",
+                        names[b], names[a]
+                    ));
+                }
+            }
+        }
+    }
+    (estimates, warnings)
 }
 
 /// Standard deviations (sigma0 times the square roots of the cofactors) and reliability.
@@ -129,6 +190,7 @@ impl Outcome {
         let precision = options
             .precision
             .then(|| Precision::compute(model, &adjustment, options));
+        let (shared, warnings) = shared_estimates(model, adjustment.sigma0);
         let rays = model.rays().to_vec();
         let active = rays.iter().map(|&r| r > 0).collect();
         Outcome {
@@ -143,6 +205,8 @@ impl Outcome {
             timings,
             options: options.clone(),
             precision,
+            shared,
+            warnings,
         }
     }
 
@@ -190,6 +254,16 @@ impl Outcome {
                         String::new(),
                         b.points[b.control[ci].point.0 as usize].name.clone(),
                     ));
+                }
+                // A priori camera parameters, in the order bundle_model makes them.
+                for cam in &b.cameras {
+                    for e in cam.estimate.iter().filter(|e| e.sigma.is_some()) {
+                        labels.push((
+                            GroupKind::Camera,
+                            cam.name.clone(),
+                            PARAMETER_NAMES[e.index].to_string(),
+                        ));
+                    }
                 }
             }
             Scene::Bal(p) => {

@@ -307,7 +307,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         let prior_offset = at;
         for p in &problem.shared_priors {
             groups.push(GroupInfo {
-                kind: GroupKind::Other,
+                kind: GroupKind::Camera,
                 components: 1,
                 ap: p.ap,
                 rays: 0,
@@ -483,6 +483,12 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
     /// The problem with the current estimate.
     pub fn problem(&self) -> &SchurProblem<B> {
         &self.problem
+    }
+
+    /// Cofactors of the shared parameters (K x K row-major) from the normal equations of the
+    /// last solve; `None` without shared parameters.
+    pub fn shared_cofactors(&self) -> Option<&[f64]> {
+        self.border_solution.as_ref().map(|b| b.m_inv.as_slice())
     }
 
     /// The camera model (with the adjusted shared parameters).
