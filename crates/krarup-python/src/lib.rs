@@ -226,19 +226,23 @@ impl PyResult_ {
         d.set_item("point", point)?;
         Ok(d)
     }
-    /// Residual components per group, shape (groups, 2); NaN where a group has one component.
+    /// Residual components per group, shape (groups, 2), or (groups, 3) when there are
+    /// three-component groups (observed projection centres); NaN where a group has fewer.
     #[getter]
     fn v<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
         let a = &self.outcome.adjustment;
-        let mut flat = Vec::with_capacity(2 * a.p.len());
-        for g in 0..a.p.len() {
+        let n = a.p.len();
+        let width = (0..n)
+            .map(|g| a.offsets[g + 1] - a.offsets[g])
+            .max()
+            .unwrap_or(2)
+            .max(2);
+        let mut flat = Vec::with_capacity(width * n);
+        for g in 0..n {
             let c = &a.residuals[a.offsets[g]..a.offsets[g + 1]];
-            flat.push(c[0]);
-            flat.push(c.get(1).copied().unwrap_or(f64::NAN));
+            flat.extend((0..width).map(|k| c.get(k).copied().unwrap_or(f64::NAN)));
         }
-        Ok(PyArray1::from_vec(py, flat)
-            .reshape([a.p.len(), 2])?
-            .into_any())
+        Ok(PyArray1::from_vec(py, flat).reshape([n, width])?.into_any())
     }
     /// Group residuals r.
     #[getter]

@@ -6,8 +6,8 @@ use std::path::{Path, PathBuf};
 use super::table::{InputError, Table};
 use crate::geometry::{Calibration, FrameCamera, PARAMETERS, PARAMETER_NAMES};
 use crate::problem::{
-    forward_intersection, Block, Camera, CameraId, ControlPoint, Estimated, Image, ImageId,
-    ImageObservation, Point, PointId,
+    forward_intersection, Block, Camera, CameraId, ControlPoint, Estimated, GnssCentre, Image,
+    ImageId, ImageObservation, Point, PointId,
 };
 use crate::robust::Options;
 
@@ -347,6 +347,7 @@ fn read_files(path: &Path) -> Result<Project, InputError> {
             "sigma_image",
             "flying_height",
             "sigma_control_xy",
+            "sigma_gnss",
             "sigma_control_z",
             "files",
             "camera",
@@ -394,6 +395,7 @@ fn read_files(path: &Path) -> Result<Project, InputError> {
     let flying_height = t.positive(&root, "flying_height", "flying_height")?;
     let sigma_control_xy = t.positive(&root, "sigma_control_xy", "sigma_control_xy")?;
     let sigma_control_z = t.positive(&root, "sigma_control_z", "sigma_control_z")?;
+    let sigma_gnss = t.positive(&root, "sigma_gnss", "sigma_gnss")?;
 
     let files = match root.get("files") {
         Some(toml::Value::Table(f)) => f.clone(),
@@ -409,7 +411,7 @@ fn read_files(path: &Path) -> Result<Project, InputError> {
     };
     t.only_keys(
         &files,
-        &["images", "observations", "control", "points"],
+        &["images", "observations", "control", "points", "gnss"],
         "files",
     )?;
     let file = |key: &str, required: bool| -> Result<Option<PathBuf>, InputError> {
@@ -423,6 +425,7 @@ fn read_files(path: &Path) -> Result<Project, InputError> {
     let observations_path = file("observations", true)?.unwrap_or_default();
     let control_path = file("control", false)?;
     let points_path = file("points", false)?;
+    let gnss_path = file("gnss", false)?;
 
     // Cameras.
     let mut cameras = Vec::new();
@@ -701,6 +704,38 @@ fn read_files(path: &Path) -> Result<Project, InputError> {
             });
         }
     }
+    let mut gnss = Vec::new();
+    if let Some(gp) = &gnss_path {
+        inputs.push(gp.clone());
+        let table = Table::read(gp, &["image", "X", "Y", "Z"])?;
+        let mut seen = HashSet::new();
+        for row in table.rows() {
+            let name = row.id("image")?;
+            let image = *image_ids.get(&name).ok_or_else(|| {
+                row.fail(
+                    "image",
+                    format!("unknown image '{name}' (not in images.csv)"),
+                )
+            })?;
+            let xyz = [row.number("X")?, row.number("Y")?, row.number("Z")?];
+            let sigma = match row.optional_sigma("sigma")? {
+                Some(s) => s,
+                None => sigma_gnss.ok_or_else(|| {
+                    row.fail(
+                        "sigma",
+                        "gnss.csv gives no sigma here and project.toml no sigma_gnss",
+                    )
+                })?,
+            };
+            if !seen.insert(name.clone()) {
+                return Err(row.fail(
+                    "image",
+                    format!("duplicate projection centre of image '{name}'"),
+                ));
+            }
+            gnss.push(GnssCentre { image, xyz, sigma });
+        }
+    }
     if let Some(pp) = &points_path {
         inputs.push(pp.clone());
         let table = Table::read(pp, &["point", "X", "Y", "Z"])?;
@@ -722,6 +757,7 @@ fn read_files(path: &Path) -> Result<Project, InputError> {
         points,
         observations,
         control,
+        gnss,
         sigma_ref: sigma_image,
         flying_height,
     };

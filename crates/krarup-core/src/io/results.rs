@@ -60,15 +60,23 @@ fn group_rows(outcome: &Outcome) -> Vec<GroupRow> {
         .collect()
 }
 
-fn observations_csv(rows: &[&GroupRow], reliability: bool) -> String {
-    let mut s = String::from("kind,image,point,v1,v2,r,u,p,gross");
+fn observations_csv(rows: &[&GroupRow], reliability: bool, v3: bool) -> String {
+    let mut s = String::from(if v3 {
+        "kind,image,point,v1,v2,v3,r,u,p,gross"
+    } else {
+        "kind,image,point,v1,v2,r,u,p,gross"
+    });
     s.push_str(if reliability {
         ",redundancy,w,tau,mdb,mdb_effect\n"
     } else {
         "\n"
     });
     for r in rows {
-        let v2 = r.v.get(1).map(|&x| num(x)).unwrap_or_default();
+        let mut v2 = r.v.get(1).map(|&x| num(x)).unwrap_or_default();
+        if v3 {
+            v2.push(',');
+            v2.push_str(&r.v.get(2).map(|&x| num(x)).unwrap_or_default());
+        }
         let _ = write!(
             s,
             "{},{},{},{},{},{},{},{},{}",
@@ -289,12 +297,16 @@ pub fn write_results(
         );
     }
     let with_reliability = outcome.precision().is_some();
+    let v3 = rows.iter().any(|r| r.v.len() > 2);
     let mut files = vec![
         ("summary.json", summary_text),
-        ("observations.csv", observations_csv(&all, with_reliability)),
+        (
+            "observations.csv",
+            observations_csv(&all, with_reliability, v3),
+        ),
         (
             "gross_errors.csv",
-            observations_csv(&gross, with_reliability),
+            observations_csv(&gross, with_reliability, v3),
         ),
         ("images.csv", images),
         ("points.csv", points),

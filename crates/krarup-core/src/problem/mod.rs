@@ -88,6 +88,18 @@ pub struct ControlPoint {
     pub check: bool,
 }
 
+/// An observed projection centre (GNSS): X0, Y0, Z0 of one image, one group of three
+/// components.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GnssCentre {
+    /// The image.
+    pub image: ImageId,
+    /// Observed X0, Y0, Z0.
+    pub xyz: [f64; 3],
+    /// A priori sigma of each component (object units).
+    pub sigma: f64,
+}
+
 /// A block of images ready to adjust.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Block {
@@ -101,6 +113,8 @@ pub struct Block {
     pub observations: Vec<ImageObservation>,
     /// Control and check points.
     pub control: Vec<ControlPoint>,
+    /// Observed projection centres (GNSS).
+    pub gnss: Vec<GnssCentre>,
     /// A priori sigma of unit weight (the image-coordinate sigma).
     pub sigma_ref: f64,
     /// Flying height (object units), when given.
@@ -176,12 +190,15 @@ impl Block {
                 });
             }
         }
+        // An observed projection centre fixes the datum like a 3D control point.
+        n_xy += self.gnss.len();
+        n_z += self.gnss.len();
         let fixed = self.images.iter().filter(|im| im.fixed).count();
         let ok = fixed >= 2 || (fixed == 1 && (n_xy >= 1 || n_z >= 1)) || (n_xy >= 2 && n_z >= 3);
         if !ok {
             return Err(BlockError::NoDatum(format!(
                 "{n_xy} planimetric and {n_z} height control point(s) and {fixed} fixed image(s); \
-                 a block needs at least 2 planimetric and 3 height control points (or fixed images)"
+                 a block needs at least 2 planimetric and 3 height control points (or fixed images, or observed projection centres)"
             )));
         }
         Ok(())

@@ -16,6 +16,8 @@ pub enum GroupKind {
     ControlXy,
     /// Height control (Z).
     ControlZ,
+    /// An observed projection centre (GNSS): X0, Y0, Z0.
+    Gnss,
     /// An a priori value of a camera parameter (self-calibration).
     Camera,
     /// Any other observation (networks, orientations).
@@ -29,6 +31,7 @@ impl GroupKind {
             GroupKind::Image => "image",
             GroupKind::ControlXy => "control_xy",
             GroupKind::ControlZ => "control_z",
+            GroupKind::Gnss => "gnss",
             GroupKind::Camera => "camera",
             GroupKind::Other => "other",
         }

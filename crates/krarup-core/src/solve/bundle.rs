@@ -2,8 +2,8 @@
 //! and check points, on the generic Schur model.
 
 use super::schur::{
-    Observation, PointControl, Projector, SchurModel, SchurProblem, SharedJacobian, SharedPrior,
-    StepRule,
+    CentreObservation, Observation, PointControl, Projector, SchurModel, SchurProblem,
+    SharedJacobian, SharedPrior, StepRule,
 };
 use crate::geometry::{Calibration, PARAMETER_NAMES};
 use crate::problem::Block;
@@ -159,6 +159,15 @@ pub fn bundle_model(
         points: block.points.iter().map(|p| p.xyz).collect(),
         observations,
         control,
+        centres: block
+            .gnss
+            .iter()
+            .map(|g| CentreObservation {
+                image: g.image.0,
+                given: g.xyz,
+                ap: (block.sigma_ref / g.sigma).powi(2),
+            })
+            .collect(),
         shared_priors: Vec::new(),
         sigma_ref: block.sigma_ref,
         length_scale: block.flying_height,

@@ -255,6 +255,13 @@ impl Outcome {
                         b.points[b.control[ci].point.0 as usize].name.clone(),
                     ));
                 }
+                for g in &b.gnss {
+                    labels.push((
+                        GroupKind::Gnss,
+                        b.images[g.image.0 as usize].name.clone(),
+                        String::new(),
+                    ));
+                }
                 // A priori camera parameters, in the order bundle_model makes them.
                 for cam in &b.cameras {
                     for e in cam.estimate.iter().filter(|e| e.sigma.is_some()) {

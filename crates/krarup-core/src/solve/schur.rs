@@ -81,6 +81,18 @@ pub struct PointControl {
     pub ap: f64,
 }
 
+/// An observed projection centre: the first three parameters of one image (X0, Y0, Z0), one
+/// group of three components.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CentreObservation {
+    /// Image index.
+    pub image: u32,
+    /// Observed X0, Y0, Z0.
+    pub given: [f64; 3],
+    /// A priori weight of the group.
+    pub ap: f64,
+}
+
 /// How each iteration's step is taken.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum StepRule {
@@ -105,7 +117,10 @@ pub struct SchurProblem<const B: usize> {
     pub observations: Vec<Observation>,
     /// Control groups, after the image groups.
     pub control: Vec<PointControl>,
-    /// A priori values of shared (camera) parameters, groups after the control groups.
+    /// Observed projection centres (for projectors whose first three parameters are the
+    /// centre), groups after the control groups.
+    pub centres: Vec<CentreObservation>,
+    /// A priori values of shared (camera) parameters, groups after the centres.
     pub shared_priors: Vec<SharedPrior>,
     /// A priori sigma of unit weight.
     pub sigma_ref: f64,
@@ -154,6 +169,7 @@ impl<const B: usize> SchurProblem<B> {
             points,
             observations,
             control: Vec::new(),
+            centres: Vec::new(),
             shared_priors: Vec::new(),
             sigma_ref: sigma,
             length_scale: None,
@@ -257,6 +273,8 @@ pub struct SchurModel<const B: usize, P: Projector<B>> {
     vinv_buffer: Vec<[f64; 9]>,
     /// Number of shared parameters (the border of the reduced system).
     n_shared: usize,
+    /// Offset of the first centre group's component.
+    centre_offset: usize,
     /// Offset of the first prior group's component.
     prior_offset: usize,
     /// Z and M^-1 of the last bordered solve.
@@ -303,6 +321,16 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             });
             control_offsets.push(at);
             at += components;
+        }
+        let centre_offset = at;
+        for c in &problem.centres {
+            groups.push(GroupInfo {
+                kind: GroupKind::Gnss,
+                components: 3,
+                ap: c.ap,
+                rays: 0,
+            });
+            at += 3;
         }
         let prior_offset = at;
         for p in &problem.shared_priors {
@@ -475,6 +503,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             block_buffer: Vec::new(),
             vinv_buffer: Vec::new(),
             n_shared,
+            centre_offset,
             prior_offset,
             border_solution: None,
         })
@@ -568,6 +597,12 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 out[at + 1] = c.given[1] - x[1];
             }
         }
+        for (k, c) in self.problem.centres.iter().enumerate() {
+            let p = &params[c.image as usize];
+            for a in 0..3 {
+                out[self.centre_offset + 3 * k + a] = c.given[a] - p[a];
+            }
+        }
         if !self.problem.shared_priors.is_empty() {
             let shared = self.projector.shared_values();
             for (k, p) in self.problem.shared_priors.iter().enumerate() {
@@ -576,21 +611,29 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         }
     }
 
-    /// Group index of the k-th prior.
-    fn prior_group(&self, k: usize) -> usize {
+    /// Group index of the k-th centre.
+    fn centre_group(&self, k: usize) -> usize {
         self.problem.observations.len() + self.problem.control.len() + k
     }
 
-    /// Component offset of group g (image, control or prior).
+    /// Group index of the k-th prior.
+    fn prior_group(&self, k: usize) -> usize {
+        self.centre_group(self.problem.centres.len()) + k
+    }
+
+    /// Component offset of group g (image, control, centre or prior).
     fn offset_of(&self, g: usize) -> usize {
         let n_obs = self.problem.observations.len();
         let n_control = self.problem.control.len();
+        let n_centres = self.problem.centres.len();
         if g < n_obs {
             2 * g
         } else if g < n_obs + n_control {
             self.control_offsets[g - n_obs]
+        } else if g < n_obs + n_control + n_centres {
+            self.centre_offset + 3 * (g - n_obs - n_control)
         } else {
-            self.prior_offset + (g - n_obs - n_control)
+            self.prior_offset + (g - n_obs - n_control - n_centres)
         }
     }
 
@@ -642,14 +685,19 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 weights[n_obs + k] * ss
             })
             .sum();
-        let first = n_obs + self.problem.control.len();
+        let centres: f64 = (0..self.problem.centres.len())
+            .map(|k| {
+                let x = &v[self.centre_offset + 3 * k..self.centre_offset + 3 * k + 3];
+                weights[self.centre_group(k)] * (x[0] * x[0] + x[1] * x[1] + x[2] * x[2])
+            })
+            .sum();
         let priors: f64 = (0..self.problem.shared_priors.len())
             .map(|k| {
                 let x = v[self.prior_offset + k];
-                weights[first + k] * x * x
+                weights[self.prior_group(k)] * x * x
             })
             .sum();
-        images + control + priors
+        images + control + centres + priors
     }
 
     /// One linear solve with Marquardt damping `lambda` (0: Gauss-Newton).
@@ -749,7 +797,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         let n_blocks = self.solver.pattern().rows.len();
         let mut blocks = std::mem::take(&mut self.block_buffer);
         blocks.resize(n_blocks * B * B, 0.0);
-        let udiag_of_block: Vec<[f64; B]> = blocks
+        let mut udiag_of_block: Vec<[f64; B]> = blocks
             .par_chunks_mut(B * B)
             .enumerate()
             .map(|(k, s)| {
@@ -803,7 +851,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             })
             .collect();
         // Gradient per free image and the reduced right-hand side.
-        let grads: Vec<([f64; B], [f64; B])> = (0..self.solver.pattern().n)
+        let mut grads: Vec<([f64; B], [f64; B])> = (0..self.solver.pattern().n)
             .into_par_iter()
             .map(|j| {
                 let mut g = [0.0; B];
@@ -822,6 +870,21 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 (g, rhs)
             })
             .collect();
+        // Observed centres act on the first three parameters of their image only.
+        for (k, c) in self.problem.centres.iter().enumerate() {
+            let Some(f) = self.free[c.image as usize] else {
+                continue;
+            };
+            let w = weights[self.centre_group(k)];
+            let kb = self.solver.pattern().diagonal(f as usize);
+            for a in 0..3 {
+                let va = v[self.centre_offset + 3 * k + a];
+                blocks[kb * B * B + a * B + a] += w * (1.0 + lambda);
+                udiag_of_block[kb][a] += w;
+                grads[f as usize].0[a] += w * va;
+                grads[f as usize].1[a] += w * va;
+            }
+        }
         let rhs: Vec<f64> = grads.iter().flat_map(|(_, r)| r.iter().copied()).collect();
         let t1 = Instant::now();
         let border = (self.n_shared > 0)

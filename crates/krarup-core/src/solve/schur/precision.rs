@@ -300,6 +300,24 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             let g = self.prior_group(k);
             redundancy[g] = 1.0 - weights[g] * m_inv[prior.index * k_all + prior.index];
         }
+        // Observed centres: Q of the image's X0, Y0, Z0; the influence is on the centre.
+        for (k, c) in self.problem.centres.iter().enumerate() {
+            let g = self.centre_group(k);
+            let w = weights[g];
+            match self.free[c.image as usize] {
+                None => {
+                    redundancy[g] = 3.0;
+                    point_influence[g] = 0.0;
+                }
+                Some(f) => {
+                    let q = block(f, f);
+                    redundancy[g] = 3.0 - w * (q[0][0] + q[1][1] + q[2][2]);
+                    point_influence[g] = (0..3)
+                        .map(|a| w * (0..3).map(|r| q[r][a] * q[r][a]).sum::<f64>().sqrt())
+                        .fold(0.0, f64::max);
+                }
+            }
+        }
         let images = self.free.iter().map(|f| f.map(|f| block(f, f))).collect();
         Ok(Cofactors {
             images,
@@ -445,6 +463,7 @@ mod tests {
             points,
             observations,
             control,
+            centres: Vec::new(),
             shared_priors: Vec::new(),
             sigma_ref: 0.005,
             length_scale: Some(1000.0),
