@@ -18,6 +18,8 @@ from krarup._krarup import (
     GeometryError,
     InputError,
     KrarupError,
+    NetworkError,
+    NetworkResult,
     OptionsError,
     OutputError,
     Project,
@@ -29,19 +31,28 @@ from krarup._krarup import adjust as _adjust
 from krarup._krarup import read_bal as _read_bal
 from krarup._krarup import read_colmap as _read_colmap
 from krarup._krarup import read_project as _read_project
+from krarup.network import adjust_network, adjust_nonlinear
+from krarup.orient import orient_absolute, orient_relative, orient_resection
 
 __all__ = [
     "OPTION_NAMES",
     "GeometryError",
     "InputError",
     "KrarupError",
+    "NetworkError",
+    "NetworkResult",
     "OptionsError",
     "OutputError",
     "Project",
     "Result",
     "__version__",
     "adjust",
+    "adjust_network",
+    "adjust_nonlinear",
     "default_options",
+    "orient_absolute",
+    "orient_relative",
+    "orient_resection",
     "read_bal",
     "read_colmap",
     "read_project",

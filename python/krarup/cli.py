@@ -144,6 +144,76 @@ def cmd_demo(args) -> int:
     return code
 
 
+def _orient_summary(result: krarup.NetworkResult, out: Path, limit: int = 20) -> None:
+    print(
+        f"{result.kind} orientation   status: {result.status}   method: {result.method}   "
+        f"sigma0: {result.sigma0:.6g}   redundancy: {result.redundancy}"
+    )
+    if result.message:
+        print(f"message: {result.message}")
+    for name, p in result.parameters.items():
+        sd = "fixed" if p["fixed"] else f"sd {p['sd']:.6g}"
+        print(f"  {name:<8}{p['value']:>18.8g}   {sd}")
+    gross = result.gross_errors
+    print(f"gross errors: {len(gross)}")
+    for g in gross[:limit]:
+        print(f"  {g['kind']:<11} point {g['label']:<20} u = {g['u']:9.2f}   p = {g['p']:.2e}")
+    if len(gross) > limit:
+        print(f"  ... and {len(gross) - limit} more (see gross_errors.csv)")
+    print(f"results: {out}")
+
+
+def cmd_orient(args) -> int:
+    settings = _settings(args.set)
+    if args.method:
+        settings = {"method": args.method, **settings}
+    if args.orientation == "absolute":
+        result = krarup.orient_absolute(
+            args.model,
+            args.control,
+            sigma_xy=args.sigma_xy,
+            sigma_z=args.sigma_z,
+            angle_unit=args.angle_unit,
+            settings=settings,
+        )
+    elif args.orientation == "relative":
+        result = krarup.orient_relative(args.project, *args.images, settings=settings)
+    else:
+        result = krarup.orient_resection(args.project, args.image, settings=settings)
+    result.write(args.out)
+    _orient_summary(result, Path(args.out))
+    return EXIT_OK if result.status in ("converged", "not_converged") else EXIT_FAILED
+
+
+def _add_orient(sub) -> None:
+    p = sub.add_parser("orient", help="absolute, relative or resection orientation")
+    kinds = p.add_subparsers(dest="orientation", required=True)
+
+    def common(q):
+        q.add_argument("--out", required=True, help="results folder")
+        q.add_argument("--method", help="danish | least_squares | lp")
+        q.add_argument(
+            "--set", action="append", default=[], metavar="NAME=VALUE", help="set an option"
+        )
+        q.set_defaults(func=cmd_orient)
+
+    q = kinds.add_parser("absolute", help="7-parameter similarity from model to ground")
+    q.add_argument("--model", required=True, help="MODEL.csv: point,X,Y,Z")
+    q.add_argument("--control", required=True, help="control.csv (FORMAT.md)")
+    q.add_argument("--sigma-xy", type=float, help="sigma of X, Y where control.csv has none")
+    q.add_argument("--sigma-z", type=float, help="sigma of Z where control.csv has none")
+    q.add_argument("--angle-unit", default="gon", help="gon | deg | rad (output)")
+    common(q)
+    q = kinds.add_parser("relative", help="dependent relative orientation of two images")
+    q.add_argument("project", help="a folder holding project.toml, or the file")
+    q.add_argument("--images", nargs=2, required=True, metavar=("A", "B"))
+    common(q)
+    q = kinds.add_parser("resection", help="one image's exterior orientation from control")
+    q.add_argument("project", help="a folder holding project.toml, or the file")
+    q.add_argument("--image", required=True)
+    common(q)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="krarup", description=__doc__)
     parser.add_argument("--version", action="version", version=krarup.__version__)
@@ -189,6 +259,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_demo)
+    _add_orient(sub)
     return parser
 
 
@@ -196,7 +267,12 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (krarup.InputError, krarup.GeometryError, krarup.OptionsError) as e:
+    except (
+        krarup.InputError,
+        krarup.GeometryError,
+        krarup.OptionsError,
+        krarup.NetworkError,
+    ) as e:
         print(f"krarup: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except krarup.OutputError as e:

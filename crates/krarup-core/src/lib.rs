@@ -3,6 +3,8 @@
 
 pub mod geometry;
 pub mod io;
+pub mod network;
+pub mod orient;
 pub mod problem;
 pub mod robust;
 pub mod solve;
@@ -32,6 +34,12 @@ pub enum Error {
         /// What is wrong.
         error: BlockError,
     },
+    /// A network that cannot be set up (shapes, sigmas, a failing residual function).
+    #[error("{0}")]
+    Network(#[from] network::NetworkError),
+    /// Geometry that does not determine an orientation (too few or collinear points).
+    #[error("{0}")]
+    Orientation(String),
     /// Writing results failed.
     #[error("{0}")]
     Output(String),

@@ -30,6 +30,12 @@ create_exception!(
 );
 create_exception!(
     krarup,
+    NetworkError,
+    KrarupError,
+    "A network that cannot be set up: shapes, indices or sigmas that do not fit together."
+);
+create_exception!(
+    krarup,
     OutputError,
     KrarupError,
     "The results could not be written."
@@ -53,6 +59,8 @@ pub fn to_py(err: krarup_core::Error) -> PyErr {
             GeometryError::new_err(e.to_string())
         }
         krarup_core::Error::Output(m) => OutputError::new_err(m),
+        krarup_core::Error::Network(e) => NetworkError::new_err(e.to_string()),
+        krarup_core::Error::Orientation(m) => GeometryError::new_err(m),
     }
 }
 
@@ -64,5 +72,6 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("GeometryError", py.get_type::<GeometryError>())?;
     m.add("OptionsError", py.get_type::<OptionsError>())?;
     m.add("OutputError", py.get_type::<OutputError>())?;
+    m.add("NetworkError", py.get_type::<NetworkError>())?;
     Ok(())
 }

@@ -1,6 +1,8 @@
 //! Python bindings of krarup-core: conversions only; the numbers live in the core.
 
 mod errors;
+mod network;
+mod orient;
 
 use std::path::PathBuf;
 
@@ -619,6 +621,12 @@ fn _krarup(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(read_colmap, m)?)?;
     m.add_function(wrap_pyfunction!(adjust, m)?)?;
     m.add_function(wrap_pyfunction!(default_options, m)?)?;
+    m.add_class::<network::PyNetworkResult>()?;
+    m.add_function(wrap_pyfunction!(network::adjust_linear, m)?)?;
+    m.add_function(wrap_pyfunction!(network::adjust_nonlinear, m)?)?;
+    m.add_function(wrap_pyfunction!(orient::orient_absolute, m)?)?;
+    m.add_function(wrap_pyfunction!(orient::orient_relative, m)?)?;
+    m.add_function(wrap_pyfunction!(orient::orient_resection, m)?)?;
     m.add("OPTION_NAMES", Options::NAMES.to_vec())?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())

@@ -12,6 +12,8 @@ pub use colmap::{
     colmap_binary, colmap_options, colmap_text, read_colmap, write_colmap, ColmapCamera,
     ColmapFormat, ColmapImage, ColmapModel, ColmapObservation, ColmapPoint2D, ColmapPoint3D,
 };
-pub use project::{read_project, AngleUnit, Project};
+pub use project::{read_project, read_project_files, AngleUnit, Project};
+pub(crate) use results::write_all;
 pub use results::{write_results, ResultsContext};
 pub use table::InputError;
+pub(crate) use table::Table;

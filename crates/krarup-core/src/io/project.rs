@@ -304,6 +304,12 @@ pub fn read_project(path: &Path) -> Result<Project, crate::Error> {
     Ok(project)
 }
 
+/// Read a project's files without the block checks of [`read_project`] (datum, determined
+/// points): for the orientations, which use parts of a block.
+pub fn read_project_files(path: &Path) -> Result<Project, InputError> {
+    read_files(path)
+}
+
 fn project_file(path: &Path) -> PathBuf {
     if path.is_dir() {
         path.join("project.toml")
