@@ -384,7 +384,7 @@ def test_missing_table_file(small_src, tmp_path):
 
 
 def test_cli_bad_option(small_src, tmp_path):
-    for args in (["--set", "no_such=1"], ["--set", "nonsense"], ["--method", "tukey"]):
+    for args in (["--set", "no_such=1"], ["--set", "nonsense"], ["--method", "no_such_method"]):
         run = _cli("adjust", small_src, "--out", tmp_path / "out", "--quiet", *args)
         assert run.returncode == 2, args
         assert run.stderr.startswith("krarup: error:"), args

@@ -88,8 +88,8 @@ def test_unknown_option_is_refused(standard_block):
     project = krarup.read_project(standard_block)
     with pytest.raises(krarup.OptionsError, match="no_such_option"):
         krarup.adjust(project, settings={"no_such_option": 1})
-    with pytest.raises(krarup.OptionsError, match="tukey"):
-        krarup.adjust(project, method="tukey")
+    with pytest.raises(krarup.OptionsError, match="no_such_method"):
+        krarup.adjust(project, method="no_such_method")
     with pytest.raises(krarup.OptionsError, match="soft_a"):
         krarup.adjust(project, settings={"soft_a": "x"})
     with pytest.raises(krarup.OptionsError, match="flag_below"):

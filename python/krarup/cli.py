@@ -1,4 +1,4 @@
-"""The `krarup` command: adjust, simulate, demo."""
+"""The `krarup` command: adjust, orient, simulate, demo, evaluate."""
 
 from __future__ import annotations
 
@@ -9,9 +9,13 @@ import tempfile
 from pathlib import Path
 
 import krarup
-from krarup import simulate
+from krarup import evaluate, simulate
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+METHOD_HELP = (
+    "danish (default) | danish_redundancy | snooping | huber | tukey | cauchy | igg3 | l1 | "
+    "lp | least_squares (docs/method.md)"
+)
 DEMO = Path(__file__).parent / "examples" / "demo"
 
 
@@ -226,7 +230,7 @@ def build_parser() -> argparse.ArgumentParser:
         "COLMAP model folder (sparse/0: cameras, images, points3D as .bin or .txt)",
     )
     p.add_argument("--out", required=True, help="results folder")
-    p.add_argument("--method", help="danish | least_squares | lp")
+    p.add_argument("--method", help=METHOD_HELP)
     p.add_argument(
         "--set",
         action="append",
@@ -255,11 +259,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="adjust the bundled example block and report")
     p.add_argument("--out", help="results folder (default: a new temporary folder)")
-    p.add_argument("--method", help="danish | least_squares | lp")
+    p.add_argument("--method", help=METHOD_HELP)
     p.add_argument("--threads", type=int)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_demo)
     _add_orient(sub)
+
+    p = sub.add_parser(
+        "evaluate", help="compare the methods on simulated blocks (Monte-Carlo; docs/evaluation.md)"
+    )
+    evaluate.add_arguments(p)
+    p.set_defaults(func=evaluate.run_from_args)
     return parser
 
 

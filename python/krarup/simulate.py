@@ -88,6 +88,8 @@ DEFAULTS = {
     "control_error_kind": "random",  # random | xy | z
     "error_min": 20.0,  # sigmas
     "error_max": 60.0,  # sigmas
+    "error_sizes": "uniform",  # uniform | log_uniform, between error_min and error_max
+    "error_rate": None,  # fraction of image observations; None = image_errors
     # approximations
     "approx_position_error": 2.0,  # m
     "approx_angle_error": 0.05,  # gon
@@ -206,6 +208,10 @@ def _options(options):
         raise ValueError("points_per_position must be >= 1")
     if not 0 < opt["error_min"] <= opt["error_max"]:
         raise ValueError("need 0 < error_min <= error_max")
+    if opt["error_sizes"] not in ("uniform", "log_uniform"):
+        raise ValueError("error_sizes must be 'uniform' or 'log_uniform'")
+    if opt["error_rate"] is not None and not 0.0 <= opt["error_rate"] < 1.0:
+        raise ValueError("error_rate must be in [0, 1) or None")
     unit = 1.0 if opt["image_unit"] == "mm" else 1.0 / opt["pixel_size"]
     if opt["sigma_image"] is None:
         opt["sigma_image"] = 0.005 * unit
@@ -417,13 +423,22 @@ def _plant_errors(opt, rng, obs_pt, rays, role, names_pts, sigma_img, images):
         used.update(picks)
         return picks
 
+    def error_size():
+        lo, hi = opt["error_min"], opt["error_max"]
+        if opt["error_sizes"] == "log_uniform":
+            return float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+        return rng.uniform(lo, hi)
+
     # control and check points carry no image error
     many = np.flatnonzero(rays >= opt["error_min_rays"])
-    image_points = choose(many, opt["image_errors"], "image errors", role)
+    count = opt["image_errors"]
+    if opt["error_rate"] is not None:
+        count = int(round(opt["error_rate"] * len(obs_pt)))
+    image_points = choose(many, count, "image errors", role)
     two = np.flatnonzero(rays == 2)
     two_ray_points = choose(two, opt["two_ray_errors"], "two-ray errors", role)
     for p in image_points + two_ray_points:
-        size = rng.uniform(opt["error_min"], opt["error_max"])
+        size = error_size()
         obs = int(rng.choice(np.flatnonzero(obs_pt == p)))
         vec = _components(rng, size, sigma_img, 2, across_base=True)
         if rays[p] == 2:
@@ -455,7 +470,7 @@ def _plant_errors(opt, rng, obs_pt, rays, role, names_pts, sigma_img, images):
         else:
             kind = "control_xy" if kind_opt == "xy" or rng.uniform() < 0.5 else "control_z"
         sigma = opt["sigma_control_xy"] if kind == "control_xy" else opt["sigma_control_z"]
-        size = rng.uniform(opt["error_min"], opt["error_max"])
+        size = error_size()
         vec = _components(rng, size, sigma, 2 if kind == "control_xy" else 1)
         ctrl_delta[p] = (kind, vec)
         planted.append(
@@ -540,7 +555,9 @@ def simulate(outdir, *, seed, **options):
     ``image_unit`` ("mm" or "px"), ``pixel_size`` (0.012 mm), ``noise`` (True),
     ``noise_scale`` (1.0), ``image_errors`` (10, on points with >= 3 rays),
     ``two_ray_errors`` (1, additional, on two-ray points), ``control_errors``
-    (1), ``error_min`` / ``error_max`` (20 / 60 sigmas),
+    (1), ``error_min`` / ``error_max`` (20 / 60 sigmas), ``error_sizes``
+    ("uniform", or "log_uniform" between those bounds), ``error_rate`` (None;
+    a fraction of the image observations replaces ``image_errors``),
     ``approx_position_error`` (2 m), ``approx_angle_error`` (0.05 gon),
     ``exact_approximations`` (False), ``write_points`` (False),
     ``overwrite`` (False).
@@ -653,7 +670,7 @@ def simulate(outdir, *, seed, **options):
         "control_height": z_count - xy_count,
         "check_points": sum(r == "check" for r in role.values()),
         # each count is planted exactly, or _plant_errors raised ValueError
-        "image_errors": opt["image_errors"],
+        "image_errors": sum(e["kind"] == "image" for e in planted) - opt["two_ray_errors"],
         "two_ray_errors": opt["two_ray_errors"],
         "control_errors": opt["control_errors"],
     }

@@ -5,7 +5,7 @@ use std::str::FromStr;
 
 use serde::Serialize;
 
-use super::weight::WeightFunction;
+use super::weight::{Estimator, WeightFunction};
 
 /// The reweighting method.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -17,11 +17,36 @@ pub enum Method {
     LeastSquares,
     /// Least squares, then iteratively reweighted Lp-norm (SPEC.md section 8).
     Lp,
+    /// The Danish schedule with residuals standardized by each group's redundancy.
+    DanishRedundancy,
+    /// Baarda's iterative data snooping: remove the largest w-test above the critical value.
+    Snooping,
+    /// Least squares, then Huber's M-estimator.
+    Huber,
+    /// Least squares, then Tukey's biweight.
+    Tukey,
+    /// Least squares, then the Cauchy M-estimator.
+    Cauchy,
+    /// Least squares, then Yang's IGG-III scheme.
+    Igg3,
+    /// Least squares, then iteratively reweighted L1.
+    L1,
 }
 
 impl Method {
     /// Every method, in the order the documentation lists them.
-    pub const ALL: [Method; 3] = [Method::Danish, Method::LeastSquares, Method::Lp];
+    pub const ALL: [Method; 10] = [
+        Method::Danish,
+        Method::LeastSquares,
+        Method::Lp,
+        Method::DanishRedundancy,
+        Method::Snooping,
+        Method::Huber,
+        Method::Tukey,
+        Method::Cauchy,
+        Method::Igg3,
+        Method::L1,
+    ];
 
     /// The name used in files, on the command line and in reports.
     pub fn name(self) -> &'static str {
@@ -29,6 +54,13 @@ impl Method {
             Method::Danish => "danish",
             Method::LeastSquares => "least_squares",
             Method::Lp => "lp",
+            Method::DanishRedundancy => "danish_redundancy",
+            Method::Snooping => "snooping",
+            Method::Huber => "huber",
+            Method::Tukey => "tukey",
+            Method::Cauchy => "cauchy",
+            Method::Igg3 => "igg3",
+            Method::L1 => "l1",
         }
     }
 }
@@ -162,6 +194,26 @@ pub struct Options {
     pub function_tolerance: f64,
     /// Norm b of the Lp method.
     pub lp_norm: f64,
+    /// Huber's constant k on u.
+    pub huber_k: f64,
+    /// Tukey's biweight constant c on u.
+    pub tukey_c: f64,
+    /// The Cauchy constant c on u.
+    pub cauchy_c: f64,
+    /// IGG-III: end of the full-weight segment.
+    pub igg3_k0: f64,
+    /// IGG-III: start of the rejection segment.
+    pub igg3_k1: f64,
+    /// L1: floor on u in the weight 1 / max(u, floor).
+    pub l1_floor: f64,
+    /// Huber, Cauchy, L1: final |u| above this value is a gross error.
+    pub flag_u_above: f64,
+    /// Lower bound of a group's mean redundancy number (danish_redundancy, snooping).
+    pub redundancy_floor: f64,
+    /// Snooping: critical value of the w-test (alpha0 = 0.1 %, two-sided).
+    pub snooping_critical: f64,
+    /// Snooping: most rounds (one group removed per round).
+    pub snooping_max_rounds: usize,
     /// Linear solver of the reduced system.
     pub linear_solver: LinearSolver,
     /// Relative residual at which conjugate gradients stop (iterative linear solver).
@@ -204,6 +256,16 @@ impl Default for Options {
             convergence_ratio: 1e-5,
             function_tolerance: 0.0,
             lp_norm: 1.0,
+            huber_k: 1.5,
+            tukey_c: 4.685,
+            cauchy_c: 2.385,
+            igg3_k0: 1.5,
+            igg3_k1: 3.0,
+            l1_floor: 0.01,
+            flag_u_above: 3.29,
+            redundancy_floor: 0.1,
+            snooping_critical: 3.29,
+            snooping_max_rounds: 100,
             linear_solver: LinearSolver::Auto,
             cg_tolerance: 1e-8,
             cg_max_iterations: 500,
@@ -243,7 +305,7 @@ fn parse_bool(name: &str, value: &str) -> Result<bool, String> {
 
 impl Options {
     /// The names of all options, as accepted by [`Options::set`].
-    pub const NAMES: [&'static str; 31] = [
+    pub const NAMES: [&'static str; 41] = [
         "method",
         "ls_iterations",
         "ls_max_iterations",
@@ -270,6 +332,16 @@ impl Options {
         "convergence_ratio",
         "function_tolerance",
         "lp_norm",
+        "huber_k",
+        "tukey_c",
+        "cauchy_c",
+        "igg3_k0",
+        "igg3_k1",
+        "l1_floor",
+        "flag_u_above",
+        "redundancy_floor",
+        "snooping_critical",
+        "snooping_max_rounds",
         "linear_solver",
         "cg_tolerance",
         "cg_max_iterations",
@@ -308,6 +380,16 @@ impl Options {
             "convergence_ratio" => self.convergence_ratio = parse_number(name, v)?,
             "lp_norm" => self.lp_norm = parse_number(name, v)?,
             "function_tolerance" => self.function_tolerance = parse_number(name, v)?,
+            "huber_k" => self.huber_k = parse_number(name, v)?,
+            "tukey_c" => self.tukey_c = parse_number(name, v)?,
+            "cauchy_c" => self.cauchy_c = parse_number(name, v)?,
+            "igg3_k0" => self.igg3_k0 = parse_number(name, v)?,
+            "igg3_k1" => self.igg3_k1 = parse_number(name, v)?,
+            "l1_floor" => self.l1_floor = parse_number(name, v)?,
+            "flag_u_above" => self.flag_u_above = parse_number(name, v)?,
+            "redundancy_floor" => self.redundancy_floor = parse_number(name, v)?,
+            "snooping_critical" => self.snooping_critical = parse_number(name, v)?,
+            "snooping_max_rounds" => self.snooping_max_rounds = parse_count(name, v)?,
             "linear_solver" => self.linear_solver = v.trim().parse()?,
             "cg_tolerance" => self.cg_tolerance = parse_number(name, v)?,
             "cg_max_iterations" => self.cg_max_iterations = parse_count(name, v)?,
@@ -338,6 +420,14 @@ impl Options {
             ("multiplier_two_rays", self.multiplier_two_rays),
             ("multiplier_three_rays", self.multiplier_three_rays),
             ("lp_norm", self.lp_norm),
+            ("huber_k", self.huber_k),
+            ("tukey_c", self.tukey_c),
+            ("cauchy_c", self.cauchy_c),
+            ("igg3_k0", self.igg3_k0),
+            ("igg3_k1", self.igg3_k1),
+            ("l1_floor", self.l1_floor),
+            ("flag_u_above", self.flag_u_above),
+            ("snooping_critical", self.snooping_critical),
         ];
         for (name, value) in positive {
             if !(value.is_finite() && value > 0.0) {
@@ -371,13 +461,31 @@ impl Options {
         if !(self.weight_one_below.is_finite() && self.weight_one_below >= 0.0) {
             return Err("option 'weight_one_below' must be >= 0".into());
         }
+        if self.igg3_k0 >= self.igg3_k1 {
+            return Err(format!(
+                "option 'igg3_k0' ({}) must be smaller than 'igg3_k1' ({})",
+                self.igg3_k0, self.igg3_k1
+            ));
+        }
+        if !(self.redundancy_floor > 0.0 && self.redundancy_floor <= 1.0) {
+            return Err(format!(
+                "option 'redundancy_floor' must lie in (0, 1], got {}",
+                self.redundancy_floor
+            ));
+        }
+        if self.snooping_max_rounds == 0 {
+            return Err("option 'snooping_max_rounds' must be at least 1".into());
+        }
         if self.ls_max_iterations == 0 || self.soft_max_iterations == 0 {
             return Err("iteration limits must be at least 1".into());
         }
-        if self.method == Method::Danish && self.drastic_iterations == 0 {
+        let danish_like = matches!(self.method, Method::Danish | Method::DanishRedundancy);
+        if danish_like && self.drastic_iterations == 0 {
             return Err("option 'drastic_iterations' must be at least 1".into());
         }
-        if self.method != Method::LeastSquares && self.ls_iterations == 0 {
+        if !matches!(self.method, Method::LeastSquares | Method::Snooping)
+            && self.ls_iterations == 0
+        {
             return Err(format!("option 'ls_iterations' must be at least 1 for the method {}: the first weights need a sigma0", self.method));
         }
         Ok(())
@@ -394,6 +502,23 @@ impl Options {
             poly_coefficient: self.poly_coefficient,
             continuous_tail: self.continuous_tail,
         }
+    }
+
+    /// The M-estimator of `method`, if it is one.
+    pub fn estimator(&self) -> Option<Estimator> {
+        Some(match self.method {
+            Method::Huber => Estimator::Huber { k: self.huber_k },
+            Method::Tukey => Estimator::Tukey { c: self.tukey_c },
+            Method::Cauchy => Estimator::Cauchy { c: self.cauchy_c },
+            Method::Igg3 => Estimator::Igg3 {
+                k0: self.igg3_k0,
+                k1: self.igg3_k1,
+            },
+            Method::L1 => Estimator::L1 {
+                floor: self.l1_floor,
+            },
+            _ => return None,
+        })
     }
 
     /// The weight function of the soft phase.
@@ -432,7 +557,7 @@ mod tests {
     fn bad_values_are_refused() {
         let mut o = Options::default();
         assert!(o
-            .set("method", "tukey")
+            .set("method", "tuckey")
             .unwrap_err()
             .contains("unknown method"));
         assert!(o.set("soft_a", "x").is_err());
@@ -440,6 +565,21 @@ mod tests {
         o.set("ls_iterations", "3.0").unwrap();
         o.set("flag_below", "2").unwrap();
         assert!(o.validate().is_err());
+        let mut o = Options::default();
+        o.set("igg3_k0", "3.5").unwrap();
+        assert!(o.validate().unwrap_err().contains("igg3_k0"));
+        let mut o = Options::default();
+        o.set("redundancy_floor", "0").unwrap();
+        assert!(o.validate().unwrap_err().contains("redundancy_floor"));
+        let mut o = Options::default();
+        o.set("tukey_c", "-1").unwrap();
+        assert!(o.validate().unwrap_err().contains("tukey_c"));
+        for m in Method::ALL {
+            let mut o = Options::default();
+            o.set("method", m.name()).unwrap();
+            assert_eq!(o.method, m);
+            o.validate().unwrap();
+        }
         assert!(o
             .set("no_such", "1")
             .unwrap_err()

@@ -4,7 +4,7 @@
 use serde::Serialize;
 
 use super::options::{Method, Options};
-use super::weight::{lp_weight, WeightFunction};
+use super::weight::{lp_weight, Estimator, WeightFunction};
 
 /// The kind of an observation group.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -115,6 +115,18 @@ pub enum Phase {
     Soft,
     /// The Lp-norm weights.
     Lp,
+    /// Data snooping: least squares after the first removal.
+    Snooping,
+    /// Huber weights.
+    Huber,
+    /// Tukey biweight weights.
+    Tukey,
+    /// Cauchy weights.
+    Cauchy,
+    /// IGG-III weights.
+    Igg3,
+    /// L1 weights.
+    L1,
 }
 
 impl Phase {
@@ -125,6 +137,12 @@ impl Phase {
             Phase::Drastic => "drastic",
             Phase::Soft => "soft",
             Phase::Lp => "lp",
+            Phase::Snooping => "snooping",
+            Phase::Huber => "huber",
+            Phase::Tukey => "tukey",
+            Phase::Cauchy => "cauchy",
+            Phase::Igg3 => "igg3",
+            Phase::L1 => "l1",
         }
     }
 }
@@ -143,6 +161,8 @@ pub enum Status {
     Diverged,
     /// The redundancy n' - u is not positive.
     NoRedundancy,
+    /// The method needs something the model cannot compute (redundancy numbers).
+    Unsupported,
 }
 
 impl Status {
@@ -154,6 +174,7 @@ impl Status {
             Status::Singular => "singular",
             Status::Diverged => "diverged",
             Status::NoRedundancy => "no_redundancy",
+            Status::Unsupported => "unsupported",
         }
     }
 
@@ -268,13 +289,15 @@ impl Groups<'_> {
         (sigma0, redundancy)
     }
 
-    /// Standardized residuals u = m sqrt(ap) r / sigma0 and their weights.
+    /// Standardized residuals u = m sqrt(ap) r / (sigma0 sqrt(rbar)) and their weights
+    /// (rbar = 1 without mean redundancy numbers).
     fn danish_weights(
         &self,
         r: &[f64],
         sigma0: f64,
         f: &WeightFunction,
         multiplier: Option<&Options>,
+        rbar: Option<&[f64]>,
     ) -> (Vec<f64>, Vec<f64>) {
         let mut u = Vec::with_capacity(r.len());
         let mut p = Vec::with_capacity(r.len());
@@ -287,12 +310,48 @@ impl Groups<'_> {
                 },
                 _ => 1.0,
             };
-            let ug = m * info.ap.sqrt() * r[g] / sigma0;
+            let scale = rbar.map_or(1.0, |rb| rb[g].sqrt());
+            let ug = m * info.ap.sqrt() * r[g] / (sigma0 * scale);
             u.push(ug);
             p.push(f.weight(ug));
         }
         (u, p)
     }
+
+    /// Standardized residuals u = sqrt(ap) r / scale and an M-estimator's weights.
+    fn estimator_weights(&self, r: &[f64], scale: f64, e: &Estimator) -> (Vec<f64>, Vec<f64>) {
+        let u: Vec<f64> = self
+            .info
+            .iter()
+            .zip(r)
+            .map(|(info, &rg)| info.ap.sqrt() * rg / scale)
+            .collect();
+        let p = u.iter().map(|&ug| e.weight(ug)).collect();
+        (u, p)
+    }
+}
+
+/// Which final groups an M-estimator flags (docs/method.md): redescending ones by their weight
+/// (Tukey: p < flag_below; IGG-III: the rejection segment u > k1), the others by |u|.
+fn estimator_flags(e: &Estimator, u: &[f64], p: &[f64], opts: &Options) -> Vec<bool> {
+    u.iter()
+        .zip(p)
+        .map(|(&ug, &pg)| match e {
+            Estimator::Tukey { .. } => pg < opts.flag_below,
+            Estimator::Igg3 { k1, .. } => ug > *k1 || ug.is_nan(),
+            _ => ug > opts.flag_u_above || ug.is_nan(),
+        })
+        .collect()
+}
+
+/// Weights as they enter sigma0 in the M-estimator phases: zero for the groups the method
+/// flags (an outlier must not inflate the scale that judges it), one otherwise: a trimmed
+/// least-squares scale, since a weighted one shrinks as the weights fall and then rejects more.
+fn sigma0_weights(e: &Estimator, u: &[f64], p: &[f64], opts: &Options) -> Vec<f64> {
+    estimator_flags(e, u, p, opts)
+        .iter()
+        .map(|&flag| if flag { 0.0 } else { 1.0 })
+        .collect()
 }
 
 struct Runner<'m, M: Model> {
@@ -305,6 +364,14 @@ struct Runner<'m, M: Model> {
     trace: Vec<TraceEntry>,
     tolerance: f64,
     free: usize,
+    /// Normal-equation weights of the last iteration (those the current residuals belong to).
+    last_weights: Vec<f64>,
+    /// danish_redundancy: mean redundancy numbers at the final weights.
+    final_rbar: Option<Vec<f64>>,
+    /// snooping: the final w-test statistics.
+    final_w: Option<Vec<f64>>,
+    /// snooping: removed groups.
+    removed: Vec<bool>,
 }
 
 enum Iteration {
@@ -328,6 +395,18 @@ impl<M: Model> Runner<'_, M> {
         p: &[f64],
         observer: &mut dyn FnMut(&TraceEntry),
     ) -> Result<Iteration, ModelFailure> {
+        self.iterate_with(phase, iteration, p, p, observer)
+    }
+
+    /// One iteration with literal weights `p`, sigma0 and `rejected` from `sigma0_p`.
+    fn iterate_with(
+        &mut self,
+        phase: Phase,
+        iteration: usize,
+        p: &[f64],
+        sigma0_p: &[f64],
+        observer: &mut dyn FnMut(&TraceEntry),
+    ) -> Result<Iteration, ModelFailure> {
         let (floor, ceiling) = (
             self.opts.normal_weight_floor,
             self.opts.normal_weight_ceiling,
@@ -339,9 +418,14 @@ impl<M: Model> Runner<'_, M> {
             .map(|(g, &pg)| g.ap * pg.clamp(floor, ceiling))
             .collect();
         let step = self.model.step(&weights, p, &mut self.v)?;
-        let (sigma0, redundancy) =
-            self.groups()
-                .sigma0(&self.v, p, &self.opts, self.opts.sigma0_weighted, self.free);
+        self.last_weights = weights;
+        let (sigma0, redundancy) = self.groups().sigma0(
+            &self.v,
+            sigma0_p,
+            &self.opts,
+            self.opts.sigma0_weighted,
+            self.free,
+        );
         if redundancy <= 0 {
             return Err(ModelFailure {
                 kind: Status::NoRedundancy,
@@ -363,7 +447,7 @@ impl<M: Model> Runner<'_, M> {
             iteration,
             sigma0,
             reduced: Groups::count_below(p, 1.0),
-            rejected: Groups::count_below(p, self.opts.sigma0_min_weight),
+            rejected: Groups::count_below(sigma0_p, self.opts.sigma0_min_weight),
             max_correction: step.max_correction,
             damped: step.damped,
         };
@@ -392,6 +476,45 @@ impl<M: Model> Runner<'_, M> {
         Ok(false)
     }
 
+    /// Mean redundancy number of each group (sum over its components / components) at the
+    /// last iteration's weights, bounded below by `redundancy_floor` and above by one.
+    fn mean_redundancy(&mut self) -> Result<Vec<f64>, ModelFailure> {
+        let weights = self.last_weights.clone();
+        let unsupported = |message: String| ModelFailure {
+            kind: Status::Unsupported,
+            message,
+        };
+        let numbers = self.model.redundancy_numbers(&weights).ok_or_else(|| {
+            unsupported(format!(
+                "the method {} needs redundancy numbers, which this model could not compute (not implemented, or a singular system)",
+                self.opts.method
+            ))
+        })?;
+        if numbers.len() != self.groups.len() {
+            return Err(unsupported(format!(
+                "the model returned {} redundancy numbers for {} groups",
+                numbers.len(),
+                self.groups.len()
+            )));
+        }
+        let floor = self.opts.redundancy_floor;
+        Ok(self
+            .groups
+            .iter()
+            .zip(numbers)
+            .map(|(g, r)| (r / g.components as f64).max(floor).min(1.0))
+            .collect())
+    }
+
+    /// Mean redundancy numbers when the method standardizes by them.
+    fn rbar_if_needed(&mut self) -> Result<Option<Vec<f64>>, ModelFailure> {
+        if self.opts.method == Method::DanishRedundancy {
+            self.mean_redundancy().map(Some)
+        } else {
+            Ok(None)
+        }
+    }
+
     fn danish(&mut self, observer: &mut dyn FnMut(&TraceEntry)) -> Result<bool, ModelFailure> {
         self.least_squares(self.opts.ls_iterations, observer)?;
         let drastic = self.opts.drastic();
@@ -400,9 +523,14 @@ impl<M: Model> Runner<'_, M> {
         let mut i = 1;
         while i <= planned {
             let r = self.groups().r(&self.v);
-            let (_, p) =
-                self.groups()
-                    .danish_weights(&r, self.sigma0, &drastic, Some(&self.opts.clone()));
+            let rbar = self.rbar_if_needed()?;
+            let (_, p) = self.groups().danish_weights(
+                &r,
+                self.sigma0,
+                &drastic,
+                Some(&self.opts.clone()),
+                rbar.as_deref(),
+            );
             self.iterate(Phase::Drastic, i, &p, observer)?;
             if i == self.opts.drastic_iterations
                 && self.sigma0 < (1.0 - self.opts.drastic_extra_decrease) * entering
@@ -412,11 +540,87 @@ impl<M: Model> Runner<'_, M> {
             i += 1;
         }
         let soft = self.opts.soft();
+        let mut converged = false;
         for i in 1..=self.opts.soft_max_iterations {
             let r = self.groups().r(&self.v);
-            let (_, p) = self.groups().danish_weights(&r, self.sigma0, &soft, None);
+            let rbar = self.rbar_if_needed()?;
+            let (_, p) =
+                self.groups()
+                    .danish_weights(&r, self.sigma0, &soft, None, rbar.as_deref());
             if let Iteration::Converged = self.iterate(Phase::Soft, i, &p, observer)? {
+                converged = true;
+                break;
+            }
+        }
+        self.final_rbar = self.rbar_if_needed()?;
+        Ok(converged)
+    }
+
+    /// Least squares, then the M-estimator `e` until converged (docs/method.md).
+    fn m_estimator(
+        &mut self,
+        e: Estimator,
+        observer: &mut dyn FnMut(&TraceEntry),
+    ) -> Result<bool, ModelFailure> {
+        let phase = match e {
+            Estimator::Huber { .. } => Phase::Huber,
+            Estimator::Tukey { .. } => Phase::Tukey,
+            Estimator::Cauchy { .. } => Phase::Cauchy,
+            Estimator::Igg3 { .. } => Phase::Igg3,
+            Estimator::L1 { .. } => Phase::L1,
+        };
+        self.least_squares(self.opts.ls_iterations, observer)?;
+        for i in 1..=self.opts.soft_max_iterations {
+            let r = self.groups().r(&self.v);
+            let (u, p) = self.groups().estimator_weights(&r, self.sigma0, &e);
+            let sigma0_p = sigma0_weights(&e, &u, &p, &self.opts);
+            if let Iteration::Converged = self.iterate_with(phase, i, &p, &sigma0_p, observer)? {
                 return Ok(true);
+            }
+        }
+        Ok(false)
+    }
+
+    /// Baarda's iterative data snooping: adjust by least squares; remove the group with the
+    /// largest w-test above `snooping_critical`; repeat until none exceeds it.
+    fn snooping(&mut self, observer: &mut dyn FnMut(&TraceEntry)) -> Result<bool, ModelFailure> {
+        let n = self.groups.len();
+        let sigma_ref = self.model.sigma_ref();
+        let mut p = vec![1.0; n];
+        let mut iteration = 0;
+        for round in 0..=self.opts.snooping_max_rounds {
+            let phase = if round == 0 {
+                Phase::LeastSquares
+            } else {
+                Phase::Snooping
+            };
+            if round == 1 {
+                iteration = 0;
+            }
+            let mut converged = false;
+            for _ in 0..self.opts.ls_max_iterations {
+                iteration += 1;
+                if let Iteration::Converged = self.iterate(phase, iteration, &p, observer)? {
+                    converged = true;
+                    break;
+                }
+            }
+            let rbar = self.mean_redundancy()?;
+            let r = self.groups().r(&self.v);
+            let w: Vec<f64> = (0..n)
+                .map(|g| self.groups[g].ap.sqrt() * r[g] / (sigma_ref * rbar[g].sqrt()))
+                .collect();
+            let worst = (0..n)
+                .filter(|&g| p[g] > 0.0 && w[g] > self.opts.snooping_critical)
+                .max_by(|&a, &b| w[a].total_cmp(&w[b]));
+            self.final_w = Some(w);
+            match worst {
+                None => return Ok(converged),
+                Some(g) if round < self.opts.snooping_max_rounds => {
+                    p[g] = 0.0;
+                    self.removed[g] = true;
+                }
+                Some(_) => break,
             }
         }
         Ok(false)
@@ -467,11 +671,27 @@ pub fn run_schedule<M: Model>(
         trace: Vec::new(),
         tolerance,
         free,
+        last_weights: Vec::new(),
+        final_rbar: None,
+        final_w: None,
+        removed: Vec::new(),
     };
+    runner.last_weights = runner.groups.iter().map(|g| g.ap).collect();
+    runner.removed = vec![false; runner.groups.len()];
     let outcome = match opts.method {
         Method::LeastSquares => runner.least_squares(opts.ls_max_iterations, observer),
-        Method::Danish => runner.danish(observer),
+        Method::Danish | Method::DanishRedundancy => runner.danish(observer),
         Method::Lp => runner.lp(observer),
+        Method::Snooping => runner.snooping(observer),
+        Method::Huber | Method::Tukey | Method::Cauchy | Method::Igg3 | Method::L1 => {
+            match opts.estimator() {
+                Some(e) => runner.m_estimator(e, observer),
+                None => Err(ModelFailure {
+                    kind: Status::Unsupported,
+                    message: format!("no weight function for the method {}", opts.method),
+                }),
+            }
+        }
     };
     finish(runner, outcome)
 }
@@ -487,15 +707,19 @@ fn finish<M: Model>(runner: Runner<'_, M>, outcome: Result<bool, ModelFailure>) 
         Err(f) => (f.kind, Some(f.message.clone())),
     };
     let sigma_ref = runner.model.sigma_ref();
-    let failed = !status.ran() || !runner.sigma0.is_finite();
-    let (u, p, gross, sigma0, redundancy) = match opts.method {
+    let failed = !status.ran()
+        || !runner.sigma0.is_finite()
+        || (opts.method == Method::DanishRedundancy && runner.final_rbar.is_none())
+        || (opts.method == Method::Snooping && runner.final_w.is_none());
+    let no_final_weights = || {
+        let p = vec![1.0; n];
+        let (s, red) = g.sigma0(&runner.v, &p, opts, false, runner.free);
+        (vec![f64::NAN; n], p, vec![false; n], s, red)
+    };
+    let (u, p, gross, sigma0, redundancy) = match (opts.method, opts.estimator()) {
         // A failed run has no final weights: it flags nothing and reports the state it reached.
-        _ if failed => {
-            let p = vec![1.0; n];
-            let (s, red) = g.sigma0(&runner.v, &p, opts, false, runner.free);
-            (vec![f64::NAN; n], p, vec![false; n], s, red)
-        }
-        Method::LeastSquares => {
+        _ if failed => no_final_weights(),
+        (Method::LeastSquares, _) => {
             let u: Vec<f64> = runner
                 .groups
                 .iter()
@@ -506,22 +730,43 @@ fn finish<M: Model>(runner: Runner<'_, M>, outcome: Result<bool, ModelFailure>) 
             let (s, red) = g.sigma0(&runner.v, &p, opts, true, runner.free);
             (u, p, vec![false; n], s, red)
         }
-        Method::Danish => {
+        (Method::Danish | Method::DanishRedundancy, _) => {
             // SPEC.md section 7: final weights from the final residuals with the soft function.
-            let (u, p) = g.danish_weights(&r, runner.sigma0, &opts.soft(), None);
+            let rbar = runner.final_rbar.as_deref();
+            let (u, p) = g.danish_weights(&r, runner.sigma0, &opts.soft(), None, rbar);
             let gross: Vec<bool> = p.iter().map(|&x| x < opts.flag_below).collect();
             let (s, red) = g.sigma0(&runner.v, &p, opts, opts.sigma0_weighted, runner.free);
             (u, p, gross, s, red)
         }
-        Method::Lp => {
+        (Method::Lp, _) => {
             // SPEC.md section 8: flags by section 7's rule relative to sigma_ref; sigma0 is the
             // least-squares sigma0 of the groups not flagged.
-            let (u, p) = g.danish_weights(&r, sigma_ref, &opts.soft(), None);
+            let (u, p) = g.danish_weights(&r, sigma_ref, &opts.soft(), None, None);
             let gross: Vec<bool> = p.iter().map(|&x| x < opts.flag_below).collect();
             let kept: Vec<f64> = gross.iter().map(|&fl| if fl { 0.0 } else { 1.0 }).collect();
             let (s, red) = g.sigma0(&runner.v, &kept, opts, false, runner.free);
             (u, p, gross, s, red)
         }
+        (Method::Snooping, _) => {
+            // Flags = removed groups; u = the w-test; sigma0 = least squares without them.
+            let u = runner.final_w.clone().unwrap_or_else(|| vec![f64::NAN; n]);
+            let p: Vec<f64> = runner
+                .removed
+                .iter()
+                .map(|&x| if x { 0.0 } else { 1.0 })
+                .collect();
+            let (s, red) = g.sigma0(&runner.v, &p, opts, false, runner.free);
+            (u, p, runner.removed.clone(), s, red)
+        }
+        (_, Some(e)) => {
+            // As SPEC.md section 7: final weights once more from the final residuals.
+            let (u, p) = g.estimator_weights(&r, runner.sigma0, &e);
+            let gross = estimator_flags(&e, &u, &p, opts);
+            let sp = sigma0_weights(&e, &u, &p, opts);
+            let (s, red) = g.sigma0(&runner.v, &sp, opts, opts.sigma0_weighted, runner.free);
+            (u, p, gross, s, red)
+        }
+        (_, None) => no_final_weights(),
     };
     let resolved = runner.model.resolved(&p);
     let offsets = runner.offsets.clone();
@@ -714,5 +959,276 @@ mod tests {
         assert!(d.trace.iter().any(|t| t.phase == Phase::Lp));
         let flagged: Vec<usize> = (0..40).filter(|&i| d.gross[i]).collect();
         assert_eq!(flagged, vec![7]);
+    }
+
+    /// A straight line y = a + b x: a linear model with exact redundancy numbers.
+    struct Line {
+        x: Vec<f64>,
+        y: Vec<f64>,
+        ab: [f64; 2],
+        groups: Vec<GroupInfo>,
+    }
+
+    impl Line {
+        fn new(x: Vec<f64>, y: Vec<f64>) -> Self {
+            let groups = vec![
+                GroupInfo {
+                    kind: GroupKind::Other,
+                    components: 1,
+                    ap: 1.0,
+                    rays: 0
+                };
+                x.len()
+            ];
+            Line {
+                x,
+                y,
+                ab: [0.0, 0.0],
+                groups,
+            }
+        }
+
+        /// The inverse of the 2x2 normal matrix with weights w.
+        fn inverse_normal(&self, w: &[f64]) -> [[f64; 2]; 2] {
+            let (mut s0, mut s1, mut s2) = (0.0, 0.0, 0.0);
+            for (xi, wi) in self.x.iter().zip(w) {
+                s0 += wi;
+                s1 += wi * xi;
+                s2 += wi * xi * xi;
+            }
+            let det = s0 * s2 - s1 * s1;
+            [[s2 / det, -s1 / det], [-s1 / det, s0 / det]]
+        }
+    }
+
+    impl Model for Line {
+        fn groups(&self) -> &[GroupInfo] {
+            &self.groups
+        }
+        fn sigma_ref(&self) -> f64 {
+            1.0
+        }
+        fn free_unknowns(&self) -> usize {
+            2
+        }
+        fn length_scale(&self) -> f64 {
+            // the extent of x: corrections below 1e-3 end the iterations
+            100.0
+        }
+        fn residuals(&self, out: &mut [f64]) {
+            for ((o, x), y) in out.iter_mut().zip(&self.x).zip(&self.y) {
+                *o = y - self.ab[0] - self.ab[1] * x;
+            }
+        }
+        fn step(
+            &mut self,
+            weights: &[f64],
+            _p: &[f64],
+            residuals: &mut [f64],
+        ) -> Result<StepReport, ModelFailure> {
+            let q = self.inverse_normal(weights);
+            let (mut b0, mut b1) = (0.0, 0.0);
+            for ((xi, wi), vi) in self.x.iter().zip(weights).zip(residuals.iter()) {
+                b0 += wi * vi;
+                b1 += wi * xi * vi;
+            }
+            let d = [q[0][0] * b0 + q[0][1] * b1, q[1][0] * b0 + q[1][1] * b1];
+            self.ab = [self.ab[0] + d[0], self.ab[1] + d[1]];
+            self.residuals(residuals);
+            Ok(StepReport {
+                max_correction: d[0].abs().max(d[1].abs()),
+                damped: false,
+                relative_decrease: 1.0,
+            })
+        }
+        fn resolved(&self, _p: &[f64]) -> Vec<bool> {
+            vec![true]
+        }
+        fn redundancy_numbers(&mut self, weights: &[f64]) -> Option<Vec<f64>> {
+            let q = self.inverse_normal(weights);
+            Some(
+                self.x
+                    .iter()
+                    .zip(weights)
+                    .map(|(&xi, &wi)| {
+                        let h = q[0][0] + 2.0 * q[0][1] * xi + q[1][1] * xi * xi;
+                        1.0 - wi * h
+                    })
+                    .collect(),
+            )
+        }
+    }
+
+    /// 30 points on y = 2 + 0.5 x with deterministic noise of sigma about 1, x from 0 to 29,
+    /// and a leverage point at x = 120; blunders of the given sizes at the given indices.
+    fn line(blunders: &[(usize, f64)]) -> Line {
+        let mut x: Vec<f64> = (0..30).map(f64::from).collect();
+        x.push(120.0);
+        let mut y: Vec<f64> = x
+            .iter()
+            .enumerate()
+            .map(|(i, xi)| 2.0 + 0.5 * xi + ((i * 37 % 17) as f64 - 8.0) / 4.9)
+            .collect();
+        for &(i, size) in blunders {
+            y[i] += size;
+        }
+        Line::new(x, y)
+    }
+
+    fn flagged(a: &Adjustment) -> Vec<usize> {
+        (0..a.gross.len()).filter(|&i| a.gross[i]).collect()
+    }
+
+    fn with_method(method: Method) -> Options {
+        Options {
+            method,
+            ..Options::default()
+        }
+    }
+
+    #[test]
+    fn line_redundancy_numbers_add_up_to_n_minus_u() {
+        let mut m = line(&[]);
+        let w: Vec<f64> = (0..31).map(|i| 1.0 + (i % 3) as f64).collect();
+        let r = m.redundancy_numbers(&w).unwrap();
+        assert!((r.iter().sum::<f64>() - 29.0).abs() < 1e-12);
+        assert!(r.iter().all(|&ri| (0.0..1.0).contains(&ri)));
+        // the leverage point controls itself least
+        let r = m.redundancy_numbers(&[1.0; 31]).unwrap();
+        assert!((r.iter().sum::<f64>() - 29.0).abs() < 1e-12);
+        assert!(r[30] < 0.25 && r[..30].iter().all(|&ri| ri > 0.85), "{r:?}");
+    }
+
+    #[test]
+    fn every_method_flags_the_planted_blunder_and_nothing_else() {
+        for method in Method::ALL {
+            if method == Method::LeastSquares {
+                continue;
+            }
+            let mut m = line(&[(12, 15.0)]);
+            let a = run_schedule(&mut m, &with_method(method), &mut |_| {});
+            // lp and l1 creep towards their vertex solution: 10 iterations do not settle them
+            let slow = matches!(method, Method::Lp | Method::L1);
+            let ok = a.status == Status::Converged || slow && a.status.ran();
+            assert!(ok, "{method}: {:?} {:?}", a.status, a.message);
+            assert_eq!(a.method, method);
+            assert_eq!(flagged(&a), vec![12], "{method}: u {:?}", a.u);
+            assert!(
+                (m.ab[0] - 2.0).abs() < 1.0 && (m.ab[1] - 0.5).abs() < 0.05,
+                "{method}"
+            );
+            assert!(
+                a.sigma0 > 0.5 && a.sigma0 < 1.5,
+                "{method}: sigma0 {}",
+                a.sigma0
+            );
+        }
+    }
+
+    #[test]
+    fn every_method_leaves_clean_data_alone() {
+        for method in Method::ALL {
+            let mut m = line(&[]);
+            let a = run_schedule(&mut m, &with_method(method), &mut |_| {});
+            let slow = matches!(method, Method::Lp | Method::L1);
+            let ok = a.status == Status::Converged || slow && a.status.ran();
+            assert!(ok, "{method}: {:?}", a.status);
+            assert!(flagged(&a).is_empty(), "{method}: u {:?}", a.u);
+        }
+    }
+
+    #[test]
+    fn m_estimators_run_their_own_phase_after_least_squares() {
+        let cases = [
+            (Method::Huber, Phase::Huber),
+            (Method::Tukey, Phase::Tukey),
+            (Method::Cauchy, Phase::Cauchy),
+            (Method::Igg3, Phase::Igg3),
+            (Method::L1, Phase::L1),
+        ];
+        for (method, phase) in cases {
+            let mut m = line(&[(5, 12.0)]);
+            let a = run_schedule(&mut m, &with_method(method), &mut |_| {});
+            let n_ls = a
+                .trace
+                .iter()
+                .take_while(|t| t.phase == Phase::LeastSquares)
+                .count();
+            assert!((1..=3).contains(&n_ls), "{method}");
+            assert!(a.trace[n_ls..].iter().all(|t| t.phase == phase), "{method}");
+            assert!(a.trace.len() > n_ls, "{method}");
+            let e = with_method(method).estimator().unwrap();
+            for (g, &ug) in a.u.iter().enumerate() {
+                assert_eq!(a.p[g], e.weight(ug), "{method} {g}");
+            }
+        }
+    }
+
+    #[test]
+    fn danish_redundancy_fails_cleanly_without_redundancy_numbers() {
+        for method in [Method::DanishRedundancy, Method::Snooping] {
+            let mut m = Mean::new(sample());
+            let a = run_schedule(&mut m, &with_method(method), &mut |_| {});
+            assert_eq!(a.status, Status::Unsupported, "{method}");
+            assert_eq!(a.status.name(), "unsupported");
+            let msg = a.message.unwrap_or_default();
+            assert!(msg.contains("redundancy numbers"), "{msg}");
+            assert!(a.gross.iter().all(|g| !g));
+            assert!(a.u.iter().all(|u| u.is_nan()));
+        }
+    }
+
+    #[test]
+    fn danish_redundancy_standardizes_by_the_mean_redundancy() {
+        // A blunder on the leverage point hides in its small residual: literal u is small.
+        let opts = with_method(Method::DanishRedundancy);
+        let mut m = line(&[(30, 12.0)]);
+        let a = run_schedule(&mut m, &opts, &mut |_| {});
+        assert_eq!(a.status, Status::Converged);
+        assert_eq!(flagged(&a), vec![30], "u {:?}", a.u);
+        // u = sqrt(ap) r / (sigma0 sqrt(rbar)) with rbar at the last iteration's weights: for
+        // the flagged point rbar is near one (it no longer pulls), for the others below one.
+        let last = a.trace.last().unwrap().sigma0;
+        for g in 0..30 {
+            let literal = a.r[g] / last;
+            assert!(a.u[g] >= literal * (1.0 - 1e-12), "{g}");
+        }
+        let mut m = line(&[(30, 12.0)]);
+        let d = run_schedule(&mut m, &Options::default(), &mut |_| {});
+        assert!(flagged(&d) != vec![30], "literal danish {:?}", d.u);
+    }
+
+    #[test]
+    fn snooping_removes_the_planted_blunders_one_per_round() {
+        let mut m = line(&[(3, 9.0), (17, -14.0), (25, 20.0)]);
+        let a = run_schedule(&mut m, &with_method(Method::Snooping), &mut |_| {});
+        assert_eq!(a.status, Status::Converged, "{:?}", a.message);
+        assert_eq!(flagged(&a), vec![3, 17, 25]);
+        for g in [3, 17, 25] {
+            assert_eq!(a.p[g], 0.0);
+        }
+        // `rejected` counts the removed groups: it grows by one per round, from 0 to 3
+        let mut rejected: Vec<usize> = a.trace.iter().map(|t| t.rejected).collect();
+        rejected.dedup();
+        assert_eq!(rejected, vec![0, 1, 2, 3]);
+        assert!(a
+            .trace
+            .iter()
+            .all(|t| (t.phase == Phase::LeastSquares) == (t.rejected == 0)));
+        // u is the w-test: below the critical value for every kept group
+        for g in 0..a.u.len() {
+            if !a.gross[g] {
+                assert!(a.u[g] <= 3.29, "{g}: {}", a.u[g]);
+            }
+        }
+        // the largest blunder went first: after round one only index 25 is out
+        let mut m = line(&[(3, 9.0), (17, -14.0), (25, 20.0)]);
+        let one = Options {
+            snooping_max_rounds: 1,
+            ..with_method(Method::Snooping)
+        };
+        let b = run_schedule(&mut m, &one, &mut |_| {});
+        assert_eq!(b.status, Status::NotConverged);
+        assert_eq!(flagged(&b), vec![25]);
     }
 }
