@@ -435,3 +435,34 @@ def test_bad_binary_names_file_and_record(clean, tmp_path):
     with pytest.raises(krarup.InputError) as info:
         krarup.read_project(bad2)
     assert "record 1 " in str(info.value) and info.value.field == "TRACK"
+
+
+def test_intrinsics_on_request_are_estimated(tmp_path):
+    m, obs = synthetic_model(seed=4)
+    m["cameras"][0]["params"] = [816.0, 400.0, 300.0, -0.01]  # f +2 %, k off
+    m["cameras"][1]["params"] = [690.0, 712.0, 320.0, 240.0]
+    folder = write_text(tmp_path / "sparse", m)
+    fixed = krarup.adjust(folder, method="least_squares")
+    free = krarup.adjust(
+        folder, method="least_squares", settings={"intrinsics": "focal_and_distortion"}
+    )
+    assert free.status == "converged"
+    assert fixed.sigma0 > 1.3 * free.sigma0
+    assert free.sigma0 == pytest.approx(0.5, rel=0.1)
+    # Two cameras: f, k of SIMPLE_RADIAL and fx, fy of PINHOLE are four more unknowns.
+    assert free.redundancy == fixed.redundancy - 4
+    est = {(e["camera"], e["parameter"]): e for e in free.cameras}
+    assert set(est) == {("1", "f"), ("1", "k"), ("5", "fx"), ("5", "fy")}
+    for key, want in {
+        ("1", "f"): 800.0,
+        ("1", "k"): -0.03,
+        ("5", "fx"): 700.0,
+        ("5", "fy"): 705.0,
+    }.items():
+        e = est[key]
+        assert abs(e["value"] - want) < 5 * e["sd"] + 1e-9, (key, e)
+    # The export carries the estimated intrinsics.
+    out = tmp_path / "exported"
+    free.export(out)
+    cams, _, _ = read_text(out)
+    assert cams[0]["params"][0] == pytest.approx(est[("1", "f")]["value"], rel=1e-12)

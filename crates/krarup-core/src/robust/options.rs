@@ -87,6 +87,32 @@ impl FromStr for Method {
     }
 }
 
+/// Which COLMAP intrinsics are estimated (shared by the images of each camera).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum IntrinsicsChoice {
+    /// All held fixed.
+    None,
+    /// Focal length(s) and distortion, the principal point held (COLMAP's own default).
+    FocalAndDistortion,
+    /// Every parameter of the camera model.
+    All,
+}
+
+impl FromStr for IntrinsicsChoice {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "none" => Ok(IntrinsicsChoice::None),
+            "focal_and_distortion" => Ok(IntrinsicsChoice::FocalAndDistortion),
+            "all" => Ok(IntrinsicsChoice::All),
+            _ => Err(format!(
+                "unknown intrinsics '{s}' (expected none, focal_and_distortion or all)"
+            )),
+        }
+    }
+}
+
 /// The linear solver for the reduced (camera) system.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -225,6 +251,8 @@ pub struct Options {
     /// Also compute standard deviations, redundancy numbers and reliability (needs the inverse
     /// of the normal equations; the method itself does not).
     pub precision: bool,
+    /// COLMAP models: which intrinsics to estimate.
+    pub intrinsics: IntrinsicsChoice,
 }
 
 impl Default for Options {
@@ -271,6 +299,7 @@ impl Default for Options {
             cg_max_iterations: 500,
             max_damping_retries: 10,
             precision: false,
+            intrinsics: IntrinsicsChoice::None,
         }
     }
 }
@@ -305,7 +334,7 @@ fn parse_bool(name: &str, value: &str) -> Result<bool, String> {
 
 impl Options {
     /// The names of all options, as accepted by [`Options::set`].
-    pub const NAMES: [&'static str; 41] = [
+    pub const NAMES: [&'static str; 42] = [
         "method",
         "ls_iterations",
         "ls_max_iterations",
@@ -347,6 +376,7 @@ impl Options {
         "cg_max_iterations",
         "max_damping_retries",
         "precision",
+        "intrinsics",
     ];
 
     /// Set one option from its textual value (`--set name=value`, project.toml). Values are
@@ -395,6 +425,7 @@ impl Options {
             "cg_max_iterations" => self.cg_max_iterations = parse_count(name, v)?,
             "max_damping_retries" => self.max_damping_retries = parse_count(name, v)?,
             "precision" => self.precision = parse_bool(name, v)?,
+            "intrinsics" => self.intrinsics = v.trim().parse()?,
             _ => {
                 return Err(format!(
                     "unknown option '{name}' (known: {})",

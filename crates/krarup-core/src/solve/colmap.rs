@@ -1,30 +1,33 @@
 //! COLMAP models on the generic Schur model: each image's pose is six unknowns, angle-axis w
 //! (from COLMAP's quaternion) and t, with P = R(w) X + t; the intrinsics of each camera are
-//! held fixed and shared by its images (estimating them, self-calibration, is not yet
-//! supported; the camera models already give their Jacobians for it).
+//! shared by its images, held fixed or (option `intrinsics`) estimated as shared parameters.
 
 use super::outcome::{Outcome, Scene};
-use super::schur::{Projector, SchurModel, SchurProblem, StepRule};
+use super::schur::{Projector, SchurModel, SchurProblem, SharedJacobian, StepRule};
 use crate::geometry::{
     angle_axis_matrix, angle_axis_to_quaternion, quaternion_to_angle_axis,
     rotate_angle_axis_with_jacobian, CameraModel, Intrinsics,
 };
 use crate::io::ColmapModel;
 use crate::problem::BlockError;
-use crate::robust::{run_schedule, Options, TraceEntry};
+use crate::robust::{run_schedule, IntrinsicsChoice, Options, TraceEntry};
 use crate::Error;
 
-/// The COLMAP camera models with fixed intrinsics; pose parameters [w (angle-axis), t].
+/// The COLMAP camera models; pose parameters [w (angle-axis), t].
 pub struct ColmapProjector {
     /// Model and intrinsics of each image's camera.
     cameras: Vec<(CameraModel, Intrinsics)>,
     /// The camera of each image (index into `cameras`).
     camera_of_image: Vec<usize>,
+    /// Per camera: its free intrinsics (indices into its parameters) and first shared index.
+    free: Vec<(Vec<usize>, usize)>,
+    /// COLMAP's camera ids, for names.
+    ids: Vec<u32>,
 }
 
 impl ColmapProjector {
     /// The projector of a model whose every image names one of its cameras.
-    pub fn new(model: &ColmapModel) -> Result<Self, String> {
+    pub fn new(model: &ColmapModel, choice: IntrinsicsChoice) -> Result<Self, String> {
         let index = model.camera_index();
         let camera_of_image = model
             .images
@@ -38,6 +41,24 @@ impl ColmapProjector {
                 })
             })
             .collect::<Result<Vec<_>, _>>()?;
+        let mut next = 0;
+        let free = model
+            .cameras
+            .iter()
+            .map(|c| {
+                let names = c.model.param_names();
+                let list: Vec<usize> = (0..names.len())
+                    .filter(|&k| match choice {
+                        IntrinsicsChoice::None => false,
+                        IntrinsicsChoice::All => true,
+                        IntrinsicsChoice::FocalAndDistortion => !names[k].starts_with('c'),
+                    })
+                    .collect();
+                let start = next;
+                next += list.len();
+                (list, start)
+            })
+            .collect();
         Ok(ColmapProjector {
             cameras: model
                 .cameras
@@ -45,7 +66,14 @@ impl ColmapProjector {
                 .map(|c| (c.model, c.intrinsics()))
                 .collect(),
             camera_of_image,
+            free,
+            ids: model.cameras.iter().map(|c| c.id).collect(),
         })
+    }
+
+    /// The current intrinsics of each camera (in the model's order).
+    pub fn intrinsics(&self) -> impl Iterator<Item = &Intrinsics> {
+        self.cameras.iter().map(|(_, k)| k)
     }
 
     fn camera(&self, image: usize) -> &(CameraModel, Intrinsics) {
@@ -93,6 +121,57 @@ impl Projector<6> for ColmapProjector {
         let r = angle_axis_matrix(&[params[0], params[1], params[2]]);
         std::array::from_fn(|j| -(r[0][j] * params[3] + r[1][j] * params[4] + r[2][j] * params[5]))
     }
+
+    fn shared_count(&self) -> usize {
+        self.free.iter().map(|(f, _)| f.len()).sum()
+    }
+
+    fn shared_names(&self) -> Vec<String> {
+        self.free
+            .iter()
+            .zip(&self.cameras)
+            .zip(&self.ids)
+            .flat_map(|(((f, _), (model, _)), id)| {
+                let names = model.param_names();
+                f.iter().map(move |&k| format!("{id}.{}", names[k]))
+            })
+            .collect()
+    }
+
+    fn shared_values(&self) -> Vec<f64> {
+        self.free
+            .iter()
+            .zip(&self.cameras)
+            .flat_map(|((f, _), (_, k))| f.iter().map(|&i| k[i]))
+            .collect()
+    }
+
+    fn set_shared(&mut self, values: &[f64]) {
+        for ((f, start), (_, k)) in self.free.iter().zip(self.cameras.iter_mut()) {
+            for (a, &i) in f.iter().enumerate() {
+                k[i] = values[start + a];
+            }
+        }
+    }
+
+    fn shared_jacobian(&self, image: usize, params: &[f64; 6], point: &[f64; 3]) -> SharedJacobian {
+        let (free, start) = &self.free[self.camera_of_image[image]];
+        if free.is_empty() {
+            return SharedJacobian::NONE;
+        }
+        let (model, k) = self.camera(image);
+        let (_, _, dk) = model.project_with_jacobians(k, &camera_point(params, point));
+        let mut out = SharedJacobian {
+            start: *start,
+            count: free.len(),
+            ..SharedJacobian::NONE
+        };
+        for (a, &i) in free.iter().enumerate() {
+            out.d[0][a] = dk[0][i];
+            out.d[1][a] = dk[1][i];
+        }
+        out
+    }
 }
 
 /// Adjust a COLMAP model (no control, no datum: Levenberg-Marquardt throughout, gauge freedom
@@ -108,7 +187,8 @@ pub fn adjust_colmap(
 ) -> Result<Outcome, Error> {
     options.validate().map_err(BlockError::Options)?;
     model.validate()?;
-    let projector = ColmapProjector::new(&model).map_err(BlockError::Options)?;
+    let projector =
+        ColmapProjector::new(&model, options.intrinsics).map_err(BlockError::Options)?;
     let observations = model.observations();
     let mut rays = vec![0usize; model.points.len()];
     let mut seen = vec![false; model.images.len()];
@@ -137,6 +217,10 @@ pub fn adjust_colmap(
     let mut schur = SchurModel::new(problem, projector, options, StepRule::LevenbergMarquardt)
         .map_err(BlockError::Options)?;
     let adjustment = run_schedule(&mut schur, options, observer);
+    for (camera, k) in model.cameras.iter_mut().zip(schur.projector().intrinsics()) {
+        let n = camera.params.len();
+        camera.params.copy_from_slice(&k[..n]);
+    }
     let adjusted = schur.problem();
     for (im, c) in model.images.iter_mut().zip(&adjusted.params) {
         let mut q = angle_axis_to_quaternion(&[c[0], c[1], c[2]]);
@@ -195,7 +279,7 @@ mod tests {
             images: vec![],
             points: vec![],
         };
-        let mut proj = ColmapProjector::new(&model).unwrap();
+        let mut proj = ColmapProjector::new(&model, IntrinsicsChoice::All).unwrap();
         proj.camera_of_image = vec![0];
         let c = [0.2, -0.3, 0.1, 0.3, -0.2, 4.0];
         let x = [0.5, -0.4, 1.0];
@@ -229,6 +313,34 @@ mod tests {
                 );
             }
         }
+        // The shared intrinsics: every one of the eight, against central differences.
+        let sj = proj.shared_jacobian(0, &c, &x);
+        assert_eq!((sj.start, sj.count), (0, 8));
+        let k0 = proj.shared_values();
+        for j in 0..8 {
+            let h = 1e-6 * k0[j].abs().max(1e-3);
+            let (mut a, mut b) = (k0.clone(), k0.clone());
+            a[j] += h;
+            b[j] -= h;
+            proj.set_shared(&a);
+            let pa = proj.project(0, &c, &x);
+            proj.set_shared(&b);
+            let pb = proj.project(0, &c, &x);
+            for i in 0..2 {
+                let fd = (pa[i] - pb[i]) / (2.0 * h);
+                assert!(
+                    (fd - sj.d[i][j]).abs() < 1e-5 * (1.0 + fd.abs()),
+                    "intrinsic {j}: {fd} vs {}",
+                    sj.d[i][j]
+                );
+            }
+        }
+        proj.set_shared(&k0);
+        let only = ColmapProjector::new(&model, IntrinsicsChoice::FocalAndDistortion).unwrap();
+        assert_eq!(
+            only.shared_names(),
+            ["1.fx", "1.fy", "1.k1", "1.k2", "1.p1", "1.p2"]
+        );
         // The centre projects nowhere: R C + t = 0.
         let centre = proj.centre(&c);
         let p = camera_point(&c, &centre);
