@@ -96,6 +96,8 @@ def _run_adjust(project_path, out, method, settings, threads, quiet, export=None
     _summary(result, out)
     for e in result.cameras:
         print(f"camera {e['camera']} {e['parameter']}: {e['value']:.6g} +- {e['sd']:.2g}")
+    if result.datum:
+        print(f"datum: {result.datum}")
     for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)
     if result.precision is not None:

@@ -372,6 +372,11 @@ impl PyResult_ {
         }
         Ok(list)
     }
+    /// How a free datum was defined (None: by the control).
+    #[getter]
+    fn datum(&self) -> Option<String> {
+        self.outcome.datum.clone()
+    }
     /// Warnings about the result (correlated camera parameters).
     #[getter]
     fn warnings(&self) -> Vec<String> {

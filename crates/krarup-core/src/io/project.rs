@@ -299,7 +299,11 @@ pub fn read_project(path: &Path) -> Result<Project, crate::Error> {
         file: project_file(path),
         error,
     };
-    project.block.check_geometry().map_err(in_project)?;
+    let datum = project.options.datum == crate::robust::DatumChoice::Control;
+    project
+        .block
+        .check_geometry_with(datum)
+        .map_err(in_project)?;
     approximate_points(&mut project.block).map_err(in_project)?;
     Ok(project)
 }

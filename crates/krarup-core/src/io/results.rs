@@ -196,6 +196,9 @@ pub fn write_results(
         summary.insert("precision".into(), value);
     }
     summary.insert("warnings".into(), json!(outcome.warnings));
+    if let Some(d) = &outcome.datum {
+        summary.insert("datum".into(), json!(d));
+    }
     for (k, v) in &ctx.extra {
         summary.insert(k.clone(), v.clone());
     }

@@ -161,11 +161,17 @@ impl Block {
 
     /// Check that every point is determined and that the block has a datum.
     pub fn check_geometry(&self) -> Result<(), BlockError> {
+        self.check_geometry_with(true)
+    }
+
+    /// Check that every point is determined, and with `datum` that the block has a datum.
+    pub fn check_geometry_with(&self, datum: bool) -> Result<(), BlockError> {
         let rays = self.rays();
         let mut has_xy = vec![false; self.points.len()];
         let mut has_z = vec![false; self.points.len()];
         let (mut n_xy, mut n_z) = (0, 0);
-        for c in self.control.iter().filter(|c| !c.check) {
+        // A free network does not use the control: only rays determine the points.
+        for c in self.control.iter().filter(|c| !c.check && datum) {
             let i = c.point.0 as usize;
             if rays[i] == 0 {
                 continue;
@@ -190,6 +196,9 @@ impl Block {
                 });
             }
         }
+        if !datum {
+            return Ok(());
+        }
         // An observed projection centre fixes the datum like a 3D control point.
         n_xy += self.gnss.len();
         n_z += self.gnss.len();
@@ -198,7 +207,7 @@ impl Block {
         if !ok {
             return Err(BlockError::NoDatum(format!(
                 "{n_xy} planimetric and {n_z} height control point(s) and {fixed} fixed image(s); \
-                 a block needs at least 2 planimetric and 3 height control points (or fixed images, or observed projection centres)"
+                 a block needs at least 2 planimetric and 3 height control points (or fixed images, or observed projection centres), or datum = \"free\" under [adjustment]"
             )));
         }
         Ok(())

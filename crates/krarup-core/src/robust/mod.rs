@@ -5,7 +5,7 @@ mod reliability;
 mod schedule;
 mod weight;
 
-pub use options::{IntrinsicsChoice, LinearSolver, Method, Options};
+pub use options::{DatumChoice, IntrinsicsChoice, LinearSolver, Method, Options};
 pub use reliability::{reliability, GroupReliability, DELTA0, W_CRITICAL};
 pub use schedule::{
     run_schedule, Adjustment, GroupInfo, GroupKind, Model, ModelFailure, Phase, Status, StepReport,

@@ -87,6 +87,28 @@ impl FromStr for Method {
     }
 }
 
+/// How the datum of a photogrammetric block is defined.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DatumChoice {
+    /// By the ground control (and observed centres, fixed images); refused without enough.
+    Control,
+    /// Free network: seven orientation parameters of two images held at their approximate
+    /// values (a minimal set, stated in the result); ground control is not used.
+    Free,
+}
+
+impl FromStr for DatumChoice {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "control" => Ok(DatumChoice::Control),
+            "free" => Ok(DatumChoice::Free),
+            _ => Err(format!("unknown datum '{s}' (expected control or free)")),
+        }
+    }
+}
+
 /// Which COLMAP intrinsics are estimated (shared by the images of each camera).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -253,6 +275,8 @@ pub struct Options {
     pub precision: bool,
     /// COLMAP models: which intrinsics to estimate.
     pub intrinsics: IntrinsicsChoice,
+    /// Projects: the datum.
+    pub datum: DatumChoice,
 }
 
 impl Default for Options {
@@ -300,6 +324,7 @@ impl Default for Options {
             max_damping_retries: 10,
             precision: false,
             intrinsics: IntrinsicsChoice::None,
+            datum: DatumChoice::Control,
         }
     }
 }
@@ -334,7 +359,7 @@ fn parse_bool(name: &str, value: &str) -> Result<bool, String> {
 
 impl Options {
     /// The names of all options, as accepted by [`Options::set`].
-    pub const NAMES: [&'static str; 42] = [
+    pub const NAMES: [&'static str; 43] = [
         "method",
         "ls_iterations",
         "ls_max_iterations",
@@ -377,6 +402,7 @@ impl Options {
         "max_damping_retries",
         "precision",
         "intrinsics",
+        "datum",
     ];
 
     /// Set one option from its textual value (`--set name=value`, project.toml). Values are
@@ -426,6 +452,7 @@ impl Options {
             "max_damping_retries" => self.max_damping_retries = parse_count(name, v)?,
             "precision" => self.precision = parse_bool(name, v)?,
             "intrinsics" => self.intrinsics = v.trim().parse()?,
+            "datum" => self.datum = v.trim().parse()?,
             _ => {
                 return Err(format!(
                     "unknown option '{name}' (known: {})",

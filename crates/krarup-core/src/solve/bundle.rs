@@ -6,8 +6,8 @@ use super::schur::{
     SharedJacobian, SharedPrior, StepRule,
 };
 use crate::geometry::{Calibration, PARAMETER_NAMES};
-use crate::problem::Block;
-use crate::robust::Options;
+use crate::problem::{Block, BlockError};
+use crate::robust::{DatumChoice, Options};
 
 /// The frame camera of each image: parameters X0, Y0, Z0, omega, phi, kappa; the free camera
 /// parameters (self-calibration) are the shared parameters, camera after camera.
@@ -119,11 +119,66 @@ impl Projector<6> for FrameProjector {
 /// The bundle adjustment of a [`Block`].
 pub type BundleModel = SchurModel<6, FrameProjector>;
 
-/// Build the model of `block`; also returns, for each control group, (control index, is height).
+/// The minimal datum of a free network: all six parameters of the image with the most
+/// observations, and of the image sharing points with it whose approximate centre is farthest
+/// from its own, the one centre coordinate along which they differ most (the scale). Returns
+/// the held (image, parameter) pairs and their description.
+fn free_datum(block: &Block) -> Result<(Vec<(u32, usize)>, String), String> {
+    let n = block.images.len();
+    let mut count = vec![0usize; n];
+    let mut images_of_point: Vec<Vec<usize>> = vec![Vec::new(); block.points.len()];
+    for o in &block.observations {
+        count[o.image.0 as usize] += 1;
+        images_of_point[o.point.0 as usize].push(o.image.0 as usize);
+    }
+    let free = |i: usize| !block.images[i].fixed;
+    let a = (0..n)
+        .filter(|&i| free(i))
+        .max_by_key(|&i| (count[i], std::cmp::Reverse(i)))
+        .ok_or("a free network needs free images")?;
+    let mut shared = vec![0usize; n];
+    for list in &images_of_point {
+        if list.contains(&a) {
+            for &i in list {
+                shared[i] += 1;
+            }
+        }
+    }
+    let ca = &block.images[a].orientation;
+    let distance = |i: usize| {
+        let c = &block.images[i].orientation;
+        ((c[0] - ca[0]).powi(2) + (c[1] - ca[1]).powi(2) + (c[2] - ca[2]).powi(2)).sqrt()
+    };
+    let b = (0..n)
+        .filter(|&i| i != a && free(i) && shared[i] >= 5)
+        .max_by(|&i, &j| distance(i).total_cmp(&distance(j)))
+        .ok_or_else(|| {
+            format!(
+                "a free network needs a second image sharing at least 5 points with image '{}'",
+                block.images[a].name
+            )
+        })?;
+    let cb = &block.images[b].orientation;
+    let axis = (0..3)
+        .max_by(|&i, &j| (cb[i] - ca[i]).abs().total_cmp(&(cb[j] - ca[j]).abs()))
+        .unwrap_or(0);
+    let mut held: Vec<(u32, usize)> = (0..6).map(|k| (a as u32, k)).collect();
+    held.push((b as u32, axis));
+    let names = ["X0", "Y0", "Z0"];
+    let text = format!(
+        "free network: image '{}' (all six orientation parameters) and {} of image '{}' held at their approximate values; ground control not used",
+        block.images[a].name, names[axis], block.images[b].name
+    );
+    Ok((held, text))
+}
+
+/// Build the model of `block`; also returns, for each control group, (control index, is
+/// height), and the description of a free datum.
 pub fn bundle_model(
     block: &Block,
     options: &Options,
-) -> Result<(BundleModel, Vec<(usize, bool)>), String> {
+) -> Result<(BundleModel, Vec<(usize, bool)>, Option<String>), BlockError> {
+    let free_network = options.datum == DatumChoice::Free;
     let rays = block.rays();
     let observations = block
         .observations
@@ -138,7 +193,7 @@ pub fn bundle_model(
     let mut control = Vec::new();
     let mut sources = Vec::new();
     for (ci, c) in block.control.iter().enumerate() {
-        if c.check || rays[c.point.0 as usize] == 0 {
+        if c.check || rays[c.point.0 as usize] == 0 || free_network {
             continue;
         }
         for (sigma, z) in [(c.sigma_xy, false), (c.sigma_z, true)] {
@@ -156,6 +211,7 @@ pub fn bundle_model(
     let mut problem = SchurProblem {
         params: block.images.iter().map(|im| im.orientation).collect(),
         fixed: block.images.iter().map(|im| im.fixed).collect(),
+        fixed_parameters: Vec::new(),
         points: block.points.iter().map(|p| p.xyz).collect(),
         observations,
         control,
@@ -192,6 +248,13 @@ pub fn bundle_model(
         next += cam.estimate.len();
     }
     problem.shared_priors = shared_priors;
+    let datum = if free_network {
+        let (held, text) = free_datum(block).map_err(BlockError::NoDatum)?;
+        problem.fixed_parameters = held;
+        Some(text)
+    } else {
+        None
+    };
     let projector = FrameProjector {
         camera_of: block.images.iter().map(|im| im.camera.0 as usize).collect(),
         cameras: block.cameras.iter().map(|c| c.calibration).collect(),
@@ -204,8 +267,10 @@ pub fn bundle_model(
         names: block.cameras.iter().map(|c| c.name.clone()).collect(),
     };
     Ok((
-        SchurModel::new(problem, projector, options, StepRule::GaussNewton)?,
+        SchurModel::new(problem, projector, options, StepRule::GaussNewton)
+            .map_err(BlockError::Options)?,
         sources,
+        datum,
     ))
 }
 

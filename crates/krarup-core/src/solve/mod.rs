@@ -20,7 +20,7 @@ pub use outcome::{Outcome, Precision, Scene, SharedEstimate};
 use crate::geometry::{bal_centre, bal_project, bal_project_with_jacobians};
 use crate::io::BalProblem;
 use crate::problem::{Block, BlockError};
-use crate::robust::{run_schedule, Options, TraceEntry};
+use crate::robust::{run_schedule, DatumChoice, Options, TraceEntry};
 
 /// Adjust `block` with `options`, calling `observer` after each iteration.
 pub fn adjust(
@@ -29,17 +29,19 @@ pub fn adjust(
     observer: &mut dyn FnMut(&TraceEntry),
 ) -> Result<Outcome, BlockError> {
     options.validate().map_err(BlockError::Options)?;
-    block.check_geometry()?;
-    let (mut model, control_groups) = bundle_model(&block, options).map_err(BlockError::Options)?;
+    block.check_geometry_with(options.datum == DatumChoice::Control)?;
+    let (mut model, control_groups, datum) = bundle_model(&block, options)?;
     let adjustment = run_schedule(&mut model, options, observer);
     write_back(&mut block, &model);
-    Ok(Outcome::new(
+    let mut outcome = Outcome::new(
         adjustment,
         &mut model,
         Scene::Block(block),
         control_groups,
         options,
-    ))
+    );
+    outcome.datum = datum;
+    Ok(outcome)
 }
 
 /// The BAL camera model on the generic Schur model: all nine parameters of each camera free.

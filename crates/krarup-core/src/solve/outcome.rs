@@ -50,6 +50,8 @@ pub struct Outcome {
     pub shared: Vec<SharedEstimate>,
     /// Warnings about the result (high correlations of camera parameters).
     pub warnings: Vec<String>,
+    /// How a free datum was defined (`None`: by the control).
+    pub datum: Option<String>,
 }
 
 /// One estimated camera parameter.
@@ -207,6 +209,7 @@ impl Outcome {
             precision,
             shared,
             warnings,
+            datum: None,
         }
     }
 

@@ -111,6 +111,8 @@ pub struct SchurProblem<const B: usize> {
     pub params: Vec<[f64; B]>,
     /// Whether each image's parameters are held fixed.
     pub fixed: Vec<bool>,
+    /// Single parameters held fixed (image, parameter index): a minimal datum.
+    pub fixed_parameters: Vec<(u32, usize)>,
     /// Object points.
     pub points: Vec<[f64; 3]>,
     /// Image observations.
@@ -166,6 +168,7 @@ impl<const B: usize> SchurProblem<B> {
         Ok(SchurProblem {
             params,
             fixed,
+            fixed_parameters: Vec::new(),
             points,
             observations,
             control: Vec::new(),
@@ -279,6 +282,11 @@ pub struct SchurModel<const B: usize, P: Projector<B>> {
     prior_offset: usize,
     /// Z and M^-1 of the last bordered solve.
     border_solution: Option<border::BorderSolution>,
+    /// Per free image: which of its parameters are held fixed (a minimal datum).
+    held: Vec<[bool; B]>,
+    /// Blocks of the reduced system in the block row or column of each image with held
+    /// parameters: (free image, blocks where it is the row, blocks where it is the column).
+    held_blocks: Vec<(usize, Vec<usize>, Vec<usize>)>,
 }
 
 impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
@@ -472,6 +480,36 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             LinearSolver::Auto if density > 0.05 && n_free * B > 20000 => iterative,
             LinearSolver::Auto => SolverKind::Sparse,
         };
+        let mut held = vec![[false; B]; n_free];
+        for &(image, k) in &problem.fixed_parameters {
+            let f =
+                free.get(image as usize).copied().flatten().ok_or_else(|| {
+                    format!("a held parameter of image {image}, which is not free")
+                })?;
+            if k >= B {
+                return Err(format!("parameter {k} of a block of {B}"));
+            }
+            held[f as usize][k] = true;
+        }
+        let mut held_blocks: Vec<(usize, Vec<usize>, Vec<usize>)> = Vec::new();
+        for (f, h) in held.iter().enumerate() {
+            if !h.iter().any(|&x| x) {
+                continue;
+            }
+            let mut as_row = Vec::new();
+            let mut as_col = Vec::new();
+            for j in 0..n_free {
+                for k in pattern.col_ptr[j]..pattern.col_ptr[j + 1] {
+                    if pattern.rows[k] == f {
+                        as_row.push(k);
+                    }
+                    if j == f {
+                        as_col.push(k);
+                    }
+                }
+            }
+            held_blocks.push((f, as_row, as_col));
+        }
         let solver = ReducedSolver::new(pattern, kind)?;
         let length_scale = match problem.length_scale {
             Some(h) => h,
@@ -506,6 +544,8 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             centre_offset,
             prior_offset,
             border_solution: None,
+            held,
+            held_blocks,
         })
     }
 
@@ -885,10 +925,34 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 grads[f as usize].1[a] += w * va;
             }
         }
+        // Held parameters: their rows and columns of S become those of the identity.
+        for (f, as_row, as_col) in &self.held_blocks {
+            for (r, _) in self.held[*f].iter().enumerate().filter(|(_, &h)| h) {
+                for &k in as_row {
+                    blocks[k * B * B + r * B..k * B * B + (r + 1) * B].fill(0.0);
+                }
+                for &k in as_col {
+                    for row in 0..B {
+                        blocks[k * B * B + row * B + r] = 0.0;
+                    }
+                }
+                let kd = self.solver.pattern().diagonal(*f);
+                blocks[kd * B * B + r * B + r] = 1.0;
+                grads[*f].0[r] = 0.0;
+                grads[*f].1[r] = 0.0;
+            }
+        }
         let rhs: Vec<f64> = grads.iter().flat_map(|(_, r)| r.iter().copied()).collect();
         let t1 = Instant::now();
-        let border = (self.n_shared > 0)
+        let mut border = (self.n_shared > 0)
             .then(|| self.border_system(evals, shared, weights, v, lambda, &vinv, &bpt, &wy));
+        if let Some(system) = border.as_mut() {
+            for (f, h) in self.held.iter().enumerate() {
+                for (r, _) in h.iter().enumerate().filter(|(_, &x)| x) {
+                    system.hold(f * B + r);
+                }
+            }
+        }
         let (x, dg) = match &border {
             None => (
                 self.solver
@@ -1056,7 +1120,8 @@ impl<const B: usize, P: Projector<B>> Model for SchurModel<B, P> {
     fn free_unknowns(&self) -> usize {
         let u = B * self.solver.pattern().n
             + 3 * self.active.iter().filter(|&&a| a).count()
-            + self.n_shared;
+            + self.n_shared
+            - self.problem.fixed_parameters.len();
         u.saturating_sub(self.problem.gauge_freedom)
     }
 

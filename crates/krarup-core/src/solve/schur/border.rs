@@ -66,6 +66,15 @@ pub(super) struct BorderSolution {
     pub m_inv: Vec<f64>,
 }
 
+impl BorderSystem {
+    /// A held image parameter: its row of Scg is zero.
+    pub fn hold(&mut self, index: usize) {
+        for column in &mut self.scg {
+            column[index] = 0.0;
+        }
+    }
+}
+
 type SlotProducts<const B: usize> = [([[f64; B]; 3], [[f64; 3]; B])];
 
 impl<const B: usize, P: Projector<B>> SchurModel<B, P> {

@@ -95,9 +95,14 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                     .binary_search(&(row as usize))
                     .expect("images sharing a point share a block");
             let m = &sinv[k * bb..(k + 1) * bb];
+            let (held_i, held_j) = (&self.held[i as usize], &self.held[j as usize]);
             let (i, j) = (i as usize * B, j as usize * B);
             std::array::from_fn(|r| {
                 std::array::from_fn(|c| {
+                    // A held parameter has no variance (its row of S^-1 is the identity's).
+                    if held_i[r] || held_j[c] {
+                        return 0.0;
+                    }
                     let base = if transpose {
                         m[c * B + r]
                     } else {
@@ -460,6 +465,7 @@ mod tests {
         SchurProblem {
             params,
             fixed: vec![true, false, false, false],
+            fixed_parameters: Vec::new(),
             points,
             observations,
             control,
