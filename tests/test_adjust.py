@@ -26,7 +26,21 @@ from krarup.simulate import simulate
 # 1. a noise-free block comes back exactly
 
 
-@pytest.mark.parametrize("method", ["least_squares", "danish"])
+@pytest.mark.parametrize(
+    "method",
+    [
+        "least_squares",
+        "danish",
+        "danish_redundancy",
+        "snooping",
+        "huber",
+        "tukey",
+        "cauchy",
+        "igg3",
+        "l1",
+        "lp",
+    ],
+)
 def test_noise_free_block_comes_back_exactly(exact_block, method):
     truth = truth_of(exact_block)
     result = krarup.adjust(exact_block, method=method)

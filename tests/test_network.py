@@ -81,11 +81,6 @@ def test_noise_free_levelling_is_exact():
     assert np.nanmax(np.abs(res.v)) < 1e-10
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="robust/schedule.rs: with residuals exactly 0, sigma0 = 0 and u = 0/0 = NaN gives "
-    "p = 0 for every group, so the drastic phase ends in no_redundancy (not this module's code)",
-)
 def test_noise_free_levelling_is_exact_with_the_danish_method():
     a, dh, names, x0, truth = levelling(noise=False)
     res = run(a, dh, names, x0)

@@ -277,6 +277,9 @@ pub struct Options {
     pub intrinsics: IntrinsicsChoice,
     /// Projects: the datum.
     pub datum: DatumChoice,
+    /// sigma0 in the standardized residuals is at least this fraction of sigma_ref (exact
+    /// data: sigma0 = 0 would make u = 0/0).
+    pub sigma0_floor: f64,
 }
 
 impl Default for Options {
@@ -325,6 +328,7 @@ impl Default for Options {
             precision: false,
             intrinsics: IntrinsicsChoice::None,
             datum: DatumChoice::Control,
+            sigma0_floor: 1e-9,
         }
     }
 }
@@ -359,7 +363,7 @@ fn parse_bool(name: &str, value: &str) -> Result<bool, String> {
 
 impl Options {
     /// The names of all options, as accepted by [`Options::set`].
-    pub const NAMES: [&'static str; 43] = [
+    pub const NAMES: [&'static str; 44] = [
         "method",
         "ls_iterations",
         "ls_max_iterations",
@@ -403,6 +407,7 @@ impl Options {
         "precision",
         "intrinsics",
         "datum",
+        "sigma0_floor",
     ];
 
     /// Set one option from its textual value (`--set name=value`, project.toml). Values are
@@ -453,6 +458,7 @@ impl Options {
             "precision" => self.precision = parse_bool(name, v)?,
             "intrinsics" => self.intrinsics = v.trim().parse()?,
             "datum" => self.datum = v.trim().parse()?,
+            "sigma0_floor" => self.sigma0_floor = parse_number(name, v)?,
             _ => {
                 return Err(format!(
                     "unknown option '{name}' (known: {})",
@@ -503,6 +509,7 @@ impl Options {
             ("drastic_extra_decrease", self.drastic_extra_decrease),
             ("normal_weight_floor", self.normal_weight_floor),
             ("sigma0_min_weight", self.sigma0_min_weight),
+            ("sigma0_floor", self.sigma0_floor),
             ("flag_below", self.flag_below),
         ];
         for (name, value) in unit {

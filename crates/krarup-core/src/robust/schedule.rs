@@ -354,6 +354,11 @@ fn sigma0_weights(e: &Estimator, u: &[f64], p: &[f64], opts: &Options) -> Vec<f6
         .collect()
 }
 
+/// sigma0 bounded below by `sigma0_floor` times sigma_ref.
+fn floored(sigma0: f64, opts: &Options, sigma_ref: f64) -> f64 {
+    sigma0.max(opts.sigma0_floor * sigma_ref)
+}
+
 struct Runner<'m, M: Model> {
     model: &'m mut M,
     opts: Options,
@@ -372,6 +377,8 @@ struct Runner<'m, M: Model> {
     final_w: Option<Vec<f64>>,
     /// snooping: removed groups.
     removed: Vec<bool>,
+    /// The a priori sigma of unit weight.
+    sigma_ref: f64,
 }
 
 enum Iteration {
@@ -380,6 +387,12 @@ enum Iteration {
 }
 
 impl<M: Model> Runner<'_, M> {
+    /// sigma0 as the standardized residuals divide by it: never below `sigma0_floor` times
+    /// sigma_ref, so that exact data (sigma0 = 0) give u = 0, not 0/0.
+    fn scale(&self) -> f64 {
+        floored(self.sigma0, &self.opts, self.sigma_ref)
+    }
+
     fn groups(&self) -> Groups<'_> {
         Groups {
             info: &self.groups,
@@ -526,7 +539,7 @@ impl<M: Model> Runner<'_, M> {
             let rbar = self.rbar_if_needed()?;
             let (_, p) = self.groups().danish_weights(
                 &r,
-                self.sigma0,
+                self.scale(),
                 &drastic,
                 Some(&self.opts.clone()),
                 rbar.as_deref(),
@@ -546,7 +559,7 @@ impl<M: Model> Runner<'_, M> {
             let rbar = self.rbar_if_needed()?;
             let (_, p) =
                 self.groups()
-                    .danish_weights(&r, self.sigma0, &soft, None, rbar.as_deref());
+                    .danish_weights(&r, self.scale(), &soft, None, rbar.as_deref());
             if let Iteration::Converged = self.iterate(Phase::Soft, i, &p, observer)? {
                 converged = true;
                 break;
@@ -572,7 +585,7 @@ impl<M: Model> Runner<'_, M> {
         self.least_squares(self.opts.ls_iterations, observer)?;
         for i in 1..=self.opts.soft_max_iterations {
             let r = self.groups().r(&self.v);
-            let (u, p) = self.groups().estimator_weights(&r, self.sigma0, &e);
+            let (u, p) = self.groups().estimator_weights(&r, self.scale(), &e);
             let sigma0_p = sigma0_weights(&e, &u, &p, &self.opts);
             if let Iteration::Converged = self.iterate_with(phase, i, &p, &sigma0_p, observer)? {
                 return Ok(true);
@@ -675,7 +688,9 @@ pub fn run_schedule<M: Model>(
         final_rbar: None,
         final_w: None,
         removed: Vec::new(),
+        sigma_ref: 0.0,
     };
+    runner.sigma_ref = runner.model.sigma_ref();
     runner.last_weights = runner.groups.iter().map(|g| g.ap).collect();
     runner.removed = vec![false; runner.groups.len()];
     let outcome = match opts.method {
@@ -707,6 +722,7 @@ fn finish<M: Model>(runner: Runner<'_, M>, outcome: Result<bool, ModelFailure>) 
         Err(f) => (f.kind, Some(f.message.clone())),
     };
     let sigma_ref = runner.model.sigma_ref();
+    let scale = floored(runner.sigma0, opts, sigma_ref);
     let failed = !status.ran()
         || !runner.sigma0.is_finite()
         || (opts.method == Method::DanishRedundancy && runner.final_rbar.is_none())
@@ -724,7 +740,7 @@ fn finish<M: Model>(runner: Runner<'_, M>, outcome: Result<bool, ModelFailure>) 
                 .groups
                 .iter()
                 .zip(&r)
-                .map(|(gi, &rg)| gi.ap.sqrt() * rg / runner.sigma0)
+                .map(|(gi, &rg)| gi.ap.sqrt() * rg / scale)
                 .collect();
             let p = vec![1.0; n];
             let (s, red) = g.sigma0(&runner.v, &p, opts, true, runner.free);
@@ -733,7 +749,7 @@ fn finish<M: Model>(runner: Runner<'_, M>, outcome: Result<bool, ModelFailure>) 
         (Method::Danish | Method::DanishRedundancy, _) => {
             // SPEC.md section 7: final weights from the final residuals with the soft function.
             let rbar = runner.final_rbar.as_deref();
-            let (u, p) = g.danish_weights(&r, runner.sigma0, &opts.soft(), None, rbar);
+            let (u, p) = g.danish_weights(&r, scale, &opts.soft(), None, rbar);
             let gross: Vec<bool> = p.iter().map(|&x| x < opts.flag_below).collect();
             let (s, red) = g.sigma0(&runner.v, &p, opts, opts.sigma0_weighted, runner.free);
             (u, p, gross, s, red)
@@ -760,7 +776,7 @@ fn finish<M: Model>(runner: Runner<'_, M>, outcome: Result<bool, ModelFailure>) 
         }
         (_, Some(e)) => {
             // As SPEC.md section 7: final weights once more from the final residuals.
-            let (u, p) = g.estimator_weights(&r, runner.sigma0, &e);
+            let (u, p) = g.estimator_weights(&r, scale, &e);
             let gross = estimator_flags(&e, &u, &p, opts);
             let sp = sigma0_weights(&e, &u, &p, opts);
             let (s, red) = g.sigma0(&runner.v, &sp, opts, opts.sigma0_weighted, runner.free);
@@ -868,6 +884,17 @@ mod tests {
             .collect();
         obs[7] += 25.0;
         obs
+    }
+
+    #[test]
+    fn exact_data_keep_every_weight() {
+        // sigma0 = 0: without the floor u = 0/0 and every group would be rejected.
+        let mut m = Mean::new(vec![2.5; 12]);
+        let d = run_schedule(&mut m, &Options::default(), &mut |_| {});
+        assert_eq!(d.status, Status::Converged);
+        assert_eq!(d.sigma0, 0.0);
+        assert!(d.gross.iter().all(|g| !g) && d.p.iter().all(|&p| p == 1.0));
+        assert_eq!(m.x, 2.5);
     }
 
     #[test]
