@@ -290,6 +290,42 @@ fn read_calibration(
     Ok((cal, estimate))
 }
 
+/// An approximate orientation of image `k` by resection (closed form: the DLT or a 2D
+/// similarity) from the points it observes whose coordinates are known (full control, check
+/// points, points.csv).
+#[allow(clippy::too_many_arguments)]
+fn resection_approximation(
+    k: usize,
+    images: &[Image],
+    cameras: &[Camera],
+    points: &[Point],
+    observations: &[ImageObservation],
+    control: &[ControlPoint],
+    known: &HashSet<usize>,
+) -> Result<[f64; 6], String> {
+    let mut coords: HashMap<usize, [f64; 3]> = known.iter().map(|&i| (i, points[i].xyz)).collect();
+    for c in control {
+        if c.xyz.iter().all(|v| v.is_finite()) {
+            coords.entry(c.point.0 as usize).or_insert(c.xyz);
+        }
+    }
+    let pairs: Vec<([f64; 3], [f64; 2])> = observations
+        .iter()
+        .filter(|o| o.image.0 as usize == k)
+        .filter_map(|o| coords.get(&(o.point.0 as usize)).map(|x| (*x, o.xy)))
+        .collect();
+    let camera = cameras[images[k].camera.0 as usize].model;
+    crate::orient::closed_form_start(&camera, &pairs)
+        .map(|(eo, _)| eo)
+        .map_err(|e| {
+            format!(
+                "image '{}' has no approximate orientation and resection from the {} points of known coordinates it observes failed: {e}",
+                images[k].name,
+                pairs.len()
+            )
+        })
+}
+
 /// Read a project: `path` is project.toml or the folder holding it.
 /// Bad files give [`crate::Error::Input`]; a block that cannot be adjusted (no datum, a point
 /// that neither rays nor control fix) gives [`crate::Error::Block`].
@@ -563,6 +599,8 @@ fn read_files(path: &Path) -> Result<Project, InputError> {
     let to_rad = angle_unit.to_radians();
     let mut images = Vec::new();
     let mut image_ids = HashMap::new();
+    // Images without an approximate orientation (all six cells empty): resection later.
+    let mut unoriented: Vec<(usize, InputError)> = Vec::new();
     for row in table.rows() {
         let id = row.id("image")?;
         let cam = row.id("camera")?;
@@ -573,11 +611,17 @@ fn read_files(path: &Path) -> Result<Project, InputError> {
             )
         })?;
         let mut o = [0.0; 6];
-        for (k, col) in ["X0", "Y0", "Z0", "omega", "phi", "kappa"]
-            .iter()
-            .enumerate()
-        {
-            o[k] = row.number(col)? * if k >= 3 { to_rad } else { 1.0 };
+        let columns = ["X0", "Y0", "Z0", "omega", "phi", "kappa"];
+        let mut given = 0;
+        for col in columns {
+            given += usize::from(row.optional_number(col)?.is_some());
+        }
+        if given == 0 {
+            unoriented.push((images.len(), row.fail("X0", "")));
+        } else {
+            for (k, col) in columns.iter().enumerate() {
+                o[k] = row.number(col)? * if k >= 3 { to_rad } else { 1.0 };
+            }
         }
         let fixed = row.flag("fixed")?;
         if image_ids
@@ -604,6 +648,7 @@ fn read_files(path: &Path) -> Result<Project, InputError> {
 
     // Object points appear in observations, control and points.csv.
     let mut points: Vec<Point> = Vec::new();
+    let mut known: HashSet<usize> = HashSet::new();
     let mut point_ids: HashMap<String, PointId> = HashMap::new();
     let mut point_id = |name: &str, points: &mut Vec<Point>| -> PointId {
         *point_ids.entry(name.to_string()).or_insert_with(|| {
@@ -758,9 +803,25 @@ fn read_files(path: &Path) -> Result<Project, InputError> {
             }
             let id = point_id(&pname, &mut points);
             points[id.0 as usize].xyz = xyz;
+            known.insert(id.0 as usize);
         }
     }
 
+    for (k, template) in unoriented {
+        images[k].orientation = resection_approximation(
+            k,
+            &images,
+            &cameras,
+            &points,
+            &observations,
+            &control,
+            &known,
+        )
+        .map_err(|message| InputError {
+            message,
+            ..template
+        })?;
+    }
     let block = Block {
         cameras,
         images,

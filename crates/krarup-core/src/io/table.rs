@@ -75,7 +75,10 @@ impl Table {
             .trim(csv::Trim::All)
             .flexible(false)
             .from_reader(text.as_bytes());
-        let headers = reader.headers().map_err(|e| csv_error(path, e))?.clone();
+        let headers = reader
+            .headers()
+            .map_err(|e| csv_error(path, &text, e))?
+            .clone();
         let mut columns = HashMap::new();
         for (i, h) in headers.iter().enumerate() {
             let name = h.trim_start_matches('\u{feff}').to_string();
@@ -110,9 +113,21 @@ impl Table {
             }
         }
         let mut records = Vec::new();
+        // Lines counted from the byte offsets: the csv crate's own line numbers are one short
+        // for files with CRLF line ends.
+        let (mut counted_to, mut line) = (0usize, 1usize);
         for rec in reader.records() {
-            let rec = rec.map_err(|e| csv_error(path, e))?;
-            let line = rec.position().map(|p| p.line() as usize).unwrap_or(0);
+            let rec = rec.map_err(|e| csv_error(path, &text, e))?;
+            let mut start = rec.position().map_or(counted_to, |p| p.byte() as usize);
+            // The position may be that of blank lines before the record.
+            while matches!(text.as_bytes().get(start), Some(b'\n' | b'\r')) {
+                start += 1;
+            }
+            line += text.as_bytes()[counted_to..start.max(counted_to)]
+                .iter()
+                .filter(|&&b| b == b'\n')
+                .count();
+            counted_to = start.max(counted_to);
             if rec.iter().all(|f| f.is_empty()) {
                 continue;
             }
@@ -140,8 +155,17 @@ impl Table {
     }
 }
 
-fn csv_error(path: &Path, e: csv::Error) -> InputError {
-    let line = e.position().map(|p| p.line() as usize);
+fn csv_error(path: &Path, text: &str, e: csv::Error) -> InputError {
+    let line = e.position().map(|p| {
+        let mut end = (p.byte() as usize).min(text.len());
+        while matches!(text.as_bytes().get(end), Some(b'\n' | b'\r')) {
+            end += 1;
+        }
+        1 + text.as_bytes()[..end]
+            .iter()
+            .filter(|&&b| b == b'\n')
+            .count()
+    });
     let message = match e.kind() {
         csv::ErrorKind::UnequalLengths {
             expected_len, len, ..
@@ -218,5 +242,35 @@ impl Row<'_> {
     /// An error about this row.
     pub fn fail(&self, column: &str, message: impl Into<String>) -> InputError {
         self.error(column, message)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn table(name: &str, text: &str) -> Result<Table, InputError> {
+        let path = std::env::temp_dir().join(format!("krarup-table-{}-{name}", std::process::id()));
+        std::fs::write(&path, text).unwrap();
+        let t = Table::read(&path, &["a", "b"]);
+        std::fs::remove_file(&path).unwrap();
+        t
+    }
+
+    #[test]
+    fn lines_are_file_lines_with_lf_and_crlf_and_blank_lines() {
+        for (name, eol) in [("lf", "\n"), ("crlf", "\r\n")] {
+            let text = ["a,b", "1,2", "", "3,x", "5,6"].join(eol) + eol;
+            let t = table(name, &text).unwrap();
+            let lines: Vec<usize> = t.rows().map(|r| r.line).collect();
+            assert_eq!(lines, [2, 4, 5], "{name}");
+            let err = t.rows().nth(1).unwrap().number("b").unwrap_err();
+            assert_eq!(err.line, Some(4), "{name}");
+            let bad = ["a,b", "1,2", "3,4,5"].join(eol) + eol;
+            let Err(e) = table(&format!("{name}-bad"), &bad) else {
+                panic!("a row with three fields must be refused");
+            };
+            assert_eq!(e.line, Some(3), "{name}");
+        }
     }
 }
