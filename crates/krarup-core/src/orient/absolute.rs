@@ -4,7 +4,7 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use super::{orientation_error, symmetric_eigen, ControlRow, Orientation, Parameter};
+use super::{orientation_error, symmetric_eigen, ControlRow, Orientation};
 use crate::geometry::{opk_matrix, opk_matrix_derivatives, Mat3};
 use crate::io::AngleUnit;
 use crate::network::{adjust_model, NetworkGroup, NetworkModel, Residuals};
@@ -255,20 +255,13 @@ pub fn orient_absolute(
         options,
     )?;
     let out = adjust_model(net, &groups, &fixed, options, observer);
-    let k = angle_unit.to_radians();
-    let parameters = SIMILARITY_NAMES
-        .iter()
-        .enumerate()
-        .map(|(i, name)| {
-            let f = if (1..4).contains(&i) { 1.0 / k } else { 1.0 };
-            Parameter {
-                name: name.to_string(),
-                value: out.x[i] * f,
-                sd: out.sd_x[i] * f,
-                fixed: false,
-            }
-        })
-        .collect();
+    let parameters = super::parameters(
+        &SIMILARITY_NAMES,
+        &out,
+        &fixed,
+        1..4,
+        angle_unit.to_radians(),
+    );
     let points = model
         .iter()
         .map(|(name, m)| (name.clone(), transform(&out.x, m).0))

@@ -37,6 +37,34 @@ pub struct Parameter {
     pub fixed: bool,
 }
 
+/// The adjusted unknowns as parameters in output units: the unknowns in `angles` are angles
+/// (radians inside), converted with `to_radians`.
+pub(crate) fn parameters(
+    names: &[&str],
+    out: &NetworkOutcome,
+    fixed: &[bool],
+    angles: std::ops::Range<usize>,
+    to_radians: f64,
+) -> Vec<Parameter> {
+    names
+        .iter()
+        .enumerate()
+        .map(|(i, name)| {
+            let f = if angles.contains(&i) {
+                1.0 / to_radians
+            } else {
+                1.0
+            };
+            Parameter {
+                name: name.to_string(),
+                value: out.x[i] * f,
+                sd: out.sd_x[i] * f,
+                fixed: fixed[i],
+            }
+        })
+        .collect()
+}
+
 /// The result of an orientation.
 #[derive(Debug, Clone)]
 pub struct Orientation {

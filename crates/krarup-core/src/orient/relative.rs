@@ -2,7 +2,7 @@
 //! the model frame), the base component bx fixed (it sets the model scale), by, bz, omega,
 //! phi, kappa of the second image free; one observation per common point: its y-parallax.
 
-use super::{opk_from_matrix, orientation_error, Orientation, Parameter};
+use super::{opk_from_matrix, orientation_error, Orientation};
 use crate::geometry::{opk_matrix, opk_matrix_derivatives, FrameCamera, Mat3};
 use crate::io::Project;
 use crate::network::{adjust_model, NetworkGroup, NetworkModel, Residuals};
@@ -209,20 +209,13 @@ pub fn orient_relative(
         options,
     )?;
     let out = adjust_model(net, &groups, &fixed, options, observer);
-    let to_rad = project.angle_unit.to_radians();
-    let parameters = RELATIVE_NAMES
-        .iter()
-        .enumerate()
-        .map(|(i, name)| {
-            let f = if i >= 3 { 1.0 / to_rad } else { 1.0 };
-            Parameter {
-                name: name.to_string(),
-                value: out.x[i] * f,
-                sd: out.sd_x[i] * f,
-                fixed: fixed[i],
-            }
-        })
-        .collect();
+    let parameters = super::parameters(
+        &RELATIVE_NAMES,
+        &out,
+        &fixed,
+        3..RELATIVE_NAMES.len(),
+        project.angle_unit.to_radians(),
+    );
     let x = &out.x;
     let r = opk_matrix(x[3], x[4], x[5]);
     let b = [x[0], x[1], x[2]];

@@ -1,6 +1,6 @@
 //! Resection: one image's exterior orientation from the image measurements of control points.
 
-use super::{orientation_error, symmetric_eigen, Orientation, Parameter};
+use super::{orientation_error, symmetric_eigen, Orientation};
 use crate::geometry::FrameCamera;
 use crate::io::Project;
 use crate::network::{adjust_model, NetworkGroup, NetworkModel, Residuals};
@@ -311,19 +311,7 @@ pub fn orient_resection(
     )?;
     let out = adjust_model(net, &groups, &fixed, options, observer);
     let to_rad = project.angle_unit.to_radians();
-    let parameters = EO_NAMES
-        .iter()
-        .enumerate()
-        .map(|(i, name)| {
-            let f = if i >= 3 { 1.0 / to_rad } else { 1.0 };
-            Parameter {
-                name: name.to_string(),
-                value: out.x[i] * f,
-                sd: out.sd_x[i] * f,
-                fixed: false,
-            }
-        })
-        .collect();
+    let parameters = super::parameters(&EO_NAMES, &out, &fixed, 3..6, to_rad);
     let mut extra = serde_json::Map::new();
     extra.insert("image".into(), serde_json::json!(image));
     extra.insert("project".into(), serde_json::json!(project.name));
