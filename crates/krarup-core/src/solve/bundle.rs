@@ -3,7 +3,7 @@
 
 use super::schur::{
     CentreObservation, Observation, PointControl, Projector, SchurModel, SchurProblem,
-    SharedJacobian, SharedPrior, StepRule,
+    SharedJacobian, SharedLayout, SharedPrior, StepRule,
 };
 use crate::geometry::{Calibration, PARAMETER_NAMES};
 use crate::problem::{Block, BlockError};
@@ -16,8 +16,8 @@ pub struct FrameProjector {
     camera_of: Vec<usize>,
     /// Calibration of each camera, kept current with the shared parameters.
     cameras: Vec<Calibration>,
-    /// Per camera: its free parameters (indices into PARAMETER_NAMES) and its first shared index.
-    free: Vec<(Vec<usize>, usize)>,
+    /// The free parameters of each camera (indices into PARAMETER_NAMES).
+    layout: SharedLayout,
     /// Per camera: no distortion and nothing free (the plain collinearity equations).
     plain: Vec<bool>,
     /// Names of the cameras.
@@ -65,54 +65,36 @@ impl Projector<6> for FrameProjector {
     }
 
     fn shared_count(&self) -> usize {
-        self.free.iter().map(|(f, _)| f.len()).sum()
+        self.layout.count()
     }
 
     fn shared_names(&self) -> Vec<String> {
-        self.free
-            .iter()
-            .zip(&self.names)
-            .flat_map(|((f, _), name)| {
-                f.iter()
-                    .map(move |&k| format!("{name}.{}", PARAMETER_NAMES[k]))
-            })
-            .collect()
+        self.layout
+            .names(&self.names, |_, k| PARAMETER_NAMES[k].to_string())
     }
 
     fn shared_values(&self) -> Vec<f64> {
-        self.free
-            .iter()
-            .zip(&self.cameras)
-            .flat_map(|((f, _), cal)| f.iter().map(|&k| cal.values[k]))
-            .collect()
+        self.layout
+            .values(self.cameras.iter().map(|c| c.values.as_slice()))
     }
 
     fn set_shared(&mut self, values: &[f64]) {
-        for ((f, start), cal) in self.free.iter().zip(self.cameras.iter_mut()) {
-            for (a, &k) in f.iter().enumerate() {
-                cal.values[k] = values[start + a];
-            }
-        }
+        self.layout.set(
+            values,
+            self.cameras.iter_mut().map(|c| c.values.as_mut_slice()),
+        );
     }
 
     fn shared_jacobian(&self, image: usize, params: &[f64; 6], point: &[f64; 3]) -> SharedJacobian {
-        let (free, start) = &self.free[self.camera_of[image]];
-        if free.is_empty() {
+        let camera = self.camera_of[image];
+        if !self.layout.is_free(camera) {
             return SharedJacobian::NONE;
         }
         let p = self
             .calibration(image)
             .project_with_jacobians(params, point);
-        let mut out = SharedJacobian {
-            start: *start,
-            count: free.len(),
-            ..SharedJacobian::NONE
-        };
-        for (a, &k) in free.iter().enumerate() {
-            out.d[0][a] = p.d_camera[0][k];
-            out.d[1][a] = p.d_camera[1][k];
-        }
-        out
+        self.layout
+            .jacobian(camera, [&p.d_camera[0], &p.d_camera[1]])
     }
 }
 
@@ -231,7 +213,6 @@ pub fn bundle_model(
         image_names: block.images.iter().map(|im| im.name.clone()).collect(),
         point_names: block.points.iter().map(|p| p.name.clone()).collect(),
     };
-    let mut free = Vec::with_capacity(block.cameras.len());
     let mut shared_priors = Vec::new();
     let mut next = 0;
     for cam in &block.cameras {
@@ -244,7 +225,6 @@ pub fn bundle_model(
                 });
             }
         }
-        free.push((cam.estimate.iter().map(|e| e.index).collect(), next));
         next += cam.estimate.len();
     }
     problem.shared_priors = shared_priors;
@@ -263,7 +243,13 @@ pub fn bundle_model(
             .iter()
             .map(|c| c.calibration.is_plain() && c.estimate.is_empty())
             .collect(),
-        free,
+        layout: SharedLayout::new(
+            block
+                .cameras
+                .iter()
+                .map(|c| c.estimate.iter().map(|e| e.index).collect())
+                .collect(),
+        ),
         names: block.cameras.iter().map(|c| c.name.clone()).collect(),
     };
     Ok((

@@ -3,7 +3,7 @@
 //! shared by its images, held fixed or (option `intrinsics`) estimated as shared parameters.
 
 use super::outcome::{Outcome, Scene};
-use super::schur::{Projector, SchurModel, SchurProblem, SharedJacobian, StepRule};
+use super::schur::{Projector, SchurModel, SchurProblem, SharedJacobian, SharedLayout, StepRule};
 use crate::geometry::{
     angle_axis_matrix, angle_axis_to_quaternion, quaternion_to_angle_axis,
     rotate_angle_axis_with_jacobian, CameraModel, Intrinsics,
@@ -19,8 +19,8 @@ pub struct ColmapProjector {
     cameras: Vec<(CameraModel, Intrinsics)>,
     /// The camera of each image (index into `cameras`).
     camera_of_image: Vec<usize>,
-    /// Per camera: its free intrinsics (indices into its parameters) and first shared index.
-    free: Vec<(Vec<usize>, usize)>,
+    /// The free intrinsics of each camera (indices into its parameters).
+    layout: SharedLayout,
     /// COLMAP's camera ids, for names.
     ids: Vec<u32>,
 }
@@ -41,22 +41,18 @@ impl ColmapProjector {
                 })
             })
             .collect::<Result<Vec<_>, _>>()?;
-        let mut next = 0;
         let free = model
             .cameras
             .iter()
             .map(|c| {
                 let names = c.model.param_names();
-                let list: Vec<usize> = (0..names.len())
+                (0..names.len())
                     .filter(|&k| match choice {
                         IntrinsicsChoice::None => false,
                         IntrinsicsChoice::All => true,
                         IntrinsicsChoice::FocalAndDistortion => !names[k].starts_with('c'),
                     })
-                    .collect();
-                let start = next;
-                next += list.len();
-                (list, start)
+                    .collect()
             })
             .collect();
         Ok(ColmapProjector {
@@ -66,7 +62,7 @@ impl ColmapProjector {
                 .map(|c| (c.model, c.intrinsics()))
                 .collect(),
             camera_of_image,
-            free,
+            layout: SharedLayout::new(free),
             ids: model.cameras.iter().map(|c| c.id).collect(),
         })
     }
@@ -123,54 +119,35 @@ impl Projector<6> for ColmapProjector {
     }
 
     fn shared_count(&self) -> usize {
-        self.free.iter().map(|(f, _)| f.len()).sum()
+        self.layout.count()
     }
 
     fn shared_names(&self) -> Vec<String> {
-        self.free
-            .iter()
-            .zip(&self.cameras)
-            .zip(&self.ids)
-            .flat_map(|(((f, _), (model, _)), id)| {
-                let names = model.param_names();
-                f.iter().map(move |&k| format!("{id}.{}", names[k]))
-            })
-            .collect()
+        let ids: Vec<String> = self.ids.iter().map(|id| id.to_string()).collect();
+        self.layout
+            .names(&ids, |c, k| self.cameras[c].0.param_names()[k].to_string())
     }
 
     fn shared_values(&self) -> Vec<f64> {
-        self.free
-            .iter()
-            .zip(&self.cameras)
-            .flat_map(|((f, _), (_, k))| f.iter().map(|&i| k[i]))
-            .collect()
+        self.layout
+            .values(self.cameras.iter().map(|(_, k)| k.as_slice()))
     }
 
     fn set_shared(&mut self, values: &[f64]) {
-        for ((f, start), (_, k)) in self.free.iter().zip(self.cameras.iter_mut()) {
-            for (a, &i) in f.iter().enumerate() {
-                k[i] = values[start + a];
-            }
-        }
+        self.layout.set(
+            values,
+            self.cameras.iter_mut().map(|(_, k)| k.as_mut_slice()),
+        );
     }
 
     fn shared_jacobian(&self, image: usize, params: &[f64; 6], point: &[f64; 3]) -> SharedJacobian {
-        let (free, start) = &self.free[self.camera_of_image[image]];
-        if free.is_empty() {
+        let camera = self.camera_of_image[image];
+        if !self.layout.is_free(camera) {
             return SharedJacobian::NONE;
         }
         let (model, k) = self.camera(image);
         let (_, _, dk) = model.project_with_jacobians(k, &camera_point(params, point));
-        let mut out = SharedJacobian {
-            start: *start,
-            count: free.len(),
-            ..SharedJacobian::NONE
-        };
-        for (a, &i) in free.iter().enumerate() {
-            out.d[0][a] = dk[0][i];
-            out.d[1][a] = dk[1][i];
-        }
-        out
+        self.layout.jacobian(camera, [&dk[0], &dk[1]])
     }
 }
 

@@ -16,7 +16,7 @@ use crate::problem::BlockError;
 use crate::robust::{
     GroupInfo, GroupKind, LinearSolver, Model, ModelFailure, Options, Status, StepReport,
 };
-pub use border::{SharedJacobian, SharedPrior};
+pub use border::{SharedJacobian, SharedLayout, SharedPrior};
 pub use precision::Cofactors;
 
 /// A camera model: image coordinates of a point from an image's parameter block.

@@ -33,6 +33,86 @@ impl SharedJacobian {
     };
 }
 
+/// Which parameters of each camera are shared unknowns: per camera its free parameter
+/// indices (into the camera's own parameter list) and its first shared index.
+#[derive(Debug, Clone, Default)]
+pub struct SharedLayout {
+    free: Vec<(Vec<usize>, usize)>,
+}
+
+impl SharedLayout {
+    /// The layout of cameras with these free parameters, camera after camera.
+    pub fn new(free_per_camera: Vec<Vec<usize>>) -> Self {
+        let mut next = 0;
+        let free = free_per_camera
+            .into_iter()
+            .map(|f| {
+                let start = next;
+                next += f.len();
+                (f, start)
+            })
+            .collect();
+        SharedLayout { free }
+    }
+
+    /// Number of shared parameters.
+    pub fn count(&self) -> usize {
+        self.free.iter().map(|(f, _)| f.len()).sum()
+    }
+
+    /// `camera.parameter` names, from the cameras' names and a parameter namer.
+    pub fn names(
+        &self,
+        cameras: &[String],
+        parameter: impl Fn(usize, usize) -> String,
+    ) -> Vec<String> {
+        let mut out = Vec::with_capacity(self.count());
+        for (c, ((f, _), name)) in self.free.iter().zip(cameras).enumerate() {
+            out.extend(f.iter().map(|&k| format!("{name}.{}", parameter(c, k))));
+        }
+        out
+    }
+
+    /// The shared values, read from each camera's parameters.
+    pub fn values<'a>(&self, cameras: impl Iterator<Item = &'a [f64]>) -> Vec<f64> {
+        self.free
+            .iter()
+            .zip(cameras)
+            .flat_map(|((f, _), values)| f.iter().map(move |&k| values[k]))
+            .collect()
+    }
+
+    /// Write the shared values into each camera's parameters.
+    pub fn set<'a>(&self, values: &[f64], cameras: impl Iterator<Item = &'a mut [f64]>) {
+        for ((f, start), params) in self.free.iter().zip(cameras) {
+            for (a, &k) in f.iter().enumerate() {
+                params[k] = values[start + a];
+            }
+        }
+    }
+
+    /// The shared Jacobian of an observation through `camera`, from its Jacobian with
+    /// respect to all of that camera's parameters (`full` rows x and y).
+    pub fn jacobian(&self, camera: usize, full: [&[f64]; 2]) -> SharedJacobian {
+        let (free, start) = &self.free[camera];
+        let mut out = SharedJacobian {
+            start: *start,
+            count: free.len(),
+            ..SharedJacobian::NONE
+        };
+        for (a, &k) in free.iter().enumerate() {
+            out.d[0][a] = full[0][k];
+            out.d[1][a] = full[1][k];
+        }
+        out
+    }
+
+    /// Whether `camera` has free parameters.
+    pub fn is_free(&self, camera: usize) -> bool {
+        !self.free[camera].0.is_empty()
+    }
+}
+
 /// An a priori value of a shared parameter, a weighted observation of it (one group).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SharedPrior {
