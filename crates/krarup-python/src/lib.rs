@@ -233,18 +233,10 @@ impl PyResult_ {
     #[getter]
     fn v<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
         let a = &self.outcome.adjustment;
-        let n = a.p.len();
-        let width = (0..n)
-            .map(|g| a.offsets[g + 1] - a.offsets[g])
-            .max()
-            .unwrap_or(2)
-            .max(2);
-        let mut flat = Vec::with_capacity(width * n);
-        for g in 0..n {
-            let c = &a.residuals[a.offsets[g]..a.offsets[g + 1]];
-            flat.extend((0..width).map(|k| c.get(k).copied().unwrap_or(f64::NAN)));
-        }
-        Ok(PyArray1::from_vec(py, flat).reshape([n, width])?.into_any())
+        let width = a.max_components().max(2);
+        Ok(PyArray1::from_vec(py, a.residual_table(width))
+            .reshape([a.p.len(), width])?
+            .into_any())
     }
     /// Group residuals r.
     #[getter]
@@ -280,7 +272,7 @@ impl PyResult_ {
             d.set_item("kind", kind.name())?;
             d.set_item("image", if image.is_empty() { None } else { Some(image) })?;
             d.set_item("point", point)?;
-            d.set_item("v", a.residuals[a.offsets[g]..a.offsets[g + 1]].to_vec())?;
+            d.set_item("v", a.v(g).to_vec())?;
             d.set_item("r", a.r[g])?;
             d.set_item("u", a.u[g])?;
             d.set_item("p", a.p[g])?;

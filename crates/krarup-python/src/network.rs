@@ -101,15 +101,10 @@ impl PyNetworkResult {
     /// Residual components per group, shape (groups, 3); NaN beyond a group's components.
     #[getter]
     fn v<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
-        let g = self.inner.network.adjustment.p.len();
-        let mut flat = Vec::with_capacity(3 * g);
-        for k in 0..g {
-            let c = self.inner.v(k);
-            for j in 0..3 {
-                flat.push(c.get(j).copied().unwrap_or(f64::NAN));
-            }
-        }
-        Ok(PyArray1::from_vec(py, flat).reshape([g, 3])?.into_any())
+        let a = &self.inner.network.adjustment;
+        Ok(PyArray1::from_vec(py, a.residual_table(3))
+            .reshape([a.p.len(), 3])?
+            .into_any())
     }
     /// Group residuals r.
     #[getter]

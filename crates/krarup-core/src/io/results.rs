@@ -50,7 +50,7 @@ fn group_rows(outcome: &Outcome) -> Vec<GroupRow> {
             kind,
             image,
             point,
-            v: a.residuals[a.offsets[g]..a.offsets[g + 1]].to_vec(),
+            v: a.v(g).to_vec(),
             r: a.r[g],
             u: a.u[g],
             p: a.p[g],

@@ -112,8 +112,7 @@ impl Orientation {
 
     /// Group residual components of group `g`.
     pub fn v(&self, g: usize) -> &[f64] {
-        let a = &self.network.adjustment;
-        &a.residuals[a.offsets[g]..a.offsets[g + 1]]
+        self.network.adjustment.v(g)
     }
 }
 

@@ -234,6 +234,31 @@ pub struct Adjustment {
     pub resolved: Vec<bool>,
 }
 
+impl Adjustment {
+    /// The residual components of group `g`.
+    pub fn v(&self, g: usize) -> &[f64] {
+        &self.residuals[self.offsets[g]..self.offsets[g + 1]]
+    }
+
+    /// The residuals as a row-major table of `width` columns per group, NaN where a group has
+    /// fewer components.
+    pub fn residual_table(&self, width: usize) -> Vec<f64> {
+        let n = self.offsets.len().saturating_sub(1);
+        (0..n)
+            .flat_map(|g| (0..width).map(move |k| self.v(g).get(k).copied().unwrap_or(f64::NAN)))
+            .collect()
+    }
+
+    /// The most components of any group.
+    pub fn max_components(&self) -> usize {
+        self.offsets
+            .windows(2)
+            .map(|w| w[1] - w[0])
+            .max()
+            .unwrap_or(0)
+    }
+}
+
 struct Groups<'a> {
     info: &'a [GroupInfo],
     offsets: Vec<usize>,

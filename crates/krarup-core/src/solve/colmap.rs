@@ -216,7 +216,7 @@ pub fn adjust_colmap(
     if a.offsets.len() > observations.len() {
         let mut sum = vec![0.0; model.points.len()];
         for (g, o) in observations.iter().enumerate() {
-            let v = &a.residuals[a.offsets[g]..a.offsets[g + 1]];
+            let v = a.v(g);
             sum[o.point as usize] += v.iter().map(|x| x * x).sum::<f64>().sqrt();
         }
         for ((p, s), &n) in model.points.iter_mut().zip(&sum).zip(&rays) {

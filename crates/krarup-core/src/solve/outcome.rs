@@ -414,12 +414,7 @@ impl Outcome {
         let a = &self.adjustment;
         (0..self.image_count())
             .filter(|&g| !(kept_only && a.gross[g]))
-            .map(|g| {
-                a.residuals[a.offsets[g]..a.offsets[g + 1]]
-                    .iter()
-                    .map(|v| v * v)
-                    .sum::<f64>()
-            })
+            .map(|g| a.v(g).iter().map(|v| v * v).sum::<f64>())
             .sum::<f64>()
             * 0.5
     }
