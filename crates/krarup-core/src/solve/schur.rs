@@ -261,6 +261,8 @@ pub struct SchurModel<const B: usize, P: Projector<B>> {
     block_pairs: Lists,
     pair_slots: Vec<(u32, u32)>,
     diagonal_block: Vec<bool>,
+    /// The pairs in point order, for a small reduced system (see [`PointMajor`]).
+    point_major: Option<PointMajor>,
     solver: ReducedSolver,
     rays: Vec<usize>,
     active: Vec<bool>,
@@ -453,6 +455,17 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 .map(|(p, &b)| (b, p as u32)),
         );
         let pair_slots: Vec<(u32, u32)> = pairs.iter().map(|p| (p.2, p.3)).collect();
+        let point_major = (rows.len() * B * B * 8 <= POINT_MAJOR_BYTES).then(|| {
+            PointMajor::build(
+                rows.len(),
+                slot_obs.len(),
+                &pairs,
+                &block_of_pair,
+                &point_slots,
+                &order,
+                |s| free[image_of_slot(s)],
+            )
+        });
         let mut diagonal_block = vec![false; rows.len()];
         for j in 0..n_free {
             diagonal_block[col_ptr[j + 1] - 1] = true;
@@ -528,6 +541,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             block_pairs,
             pair_slots,
             diagonal_block,
+            point_major,
             solver,
             rays,
             active,
@@ -837,79 +851,41 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         let n_blocks = self.solver.pattern().rows.len();
         let mut blocks = std::mem::take(&mut self.block_buffer);
         blocks.resize(n_blocks * B * B, 0.0);
-        let mut udiag_of_block: Vec<[f64; B]> = blocks
-            .par_chunks_mut(B * B)
-            .enumerate()
-            .map(|(k, s)| {
-                // Accumulate in fixed-size arrays: no bounds checks, so the loops vectorise.
-                let mut acc = [[0.0; B]; B];
-                let mut diag = [0.0; B];
-                if self.diagonal_block[k] {
-                    // Only (a, a) pairs meet here (one observation per point and image), and
-                    // U - Y W^T is symmetric: the upper triangle, mirrored below.
-                    for &p in self.block_pairs.get(k) {
-                        let a = self.pair_slots[p as usize].0 as usize;
-                        let (e, w) = (&evals[a], slot_weight(a));
-                        let (j0, j1) = (&e.jc[0], &e.jc[1]);
-                        let ya = &wy[a].1;
-                        let [w0, w1, w2] = &wy[a].0;
-                        for r in 0..B {
-                            let [y0, y1, y2] = ya[r];
-                            let (x0, x1) = (w * j0[r], w * j1[r]);
-                            diag[r] += x0 * j0[r] + x1 * j1[r];
-                            let row = &mut acc[r];
-                            for c in r..B {
-                                row[c] += x0 * j0[c] + x1 * j1[c]
-                                    - (y0 * w0[c] + y1 * w1[c] + y2 * w2[c]);
-                            }
+        let n_free = self.solver.pattern().n;
+        let kernel = BlockKernel {
+            evals,
+            weights,
+            slot_obs: &self.slot_obs,
+            wy: &wy,
+            pair_slots: &self.pair_slots,
+            lambda,
+        };
+        let (mut udiag_of_block, mut grads) = match &self.point_major {
+            Some(pm) => pm.accumulate(&kernel, &self.diagonal_block, n_free, &bpt, &mut blocks),
+            None => {
+                let udiag: Vec<[f64; B]> = blocks
+                    .par_chunks_mut(B * B)
+                    .enumerate()
+                    .map(|(k, s)| kernel.block(self.block_pairs.get(k), self.diagonal_block[k], s))
+                    .collect();
+                // Gradient per free image and the reduced right-hand side.
+                let grads: Vec<([f64; B], [f64; B])> = (0..n_free)
+                    .into_par_iter()
+                    .map(|j| {
+                        let mut g = ([0.0; B], [0.0; B]);
+                        for &s in self.image_slots.get(j) {
+                            kernel.add_gradient(
+                                s as usize,
+                                &bpt[point_of_slot(s as usize)],
+                                &mut g,
+                            );
                         }
-                    }
-                    for r in 0..B {
-                        acc[r][r] += lambda * diag[r];
-                        for c in 0..r {
-                            acc[r][c] = acc[c][r];
-                        }
-                    }
-                } else {
-                    for &p in self.block_pairs.get(k) {
-                        let (a, b) = self.pair_slots[p as usize];
-                        let ya = &wy[a as usize].1;
-                        let [w0, w1, w2] = &wy[b as usize].0;
-                        for r in 0..B {
-                            let [y0, y1, y2] = ya[r];
-                            let row = &mut acc[r];
-                            for c in 0..B {
-                                row[c] -= y0 * w0[c] + y1 * w1[c] + y2 * w2[c];
-                            }
-                        }
-                    }
-                }
-                for (row, out) in acc.iter().zip(s.chunks_exact_mut(B)) {
-                    out.copy_from_slice(row);
-                }
-                diag
-            })
-            .collect();
-        // Gradient per free image and the reduced right-hand side.
-        let mut grads: Vec<([f64; B], [f64; B])> = (0..self.solver.pattern().n)
-            .into_par_iter()
-            .map(|j| {
-                let mut g = [0.0; B];
-                let mut rhs = [0.0; B];
-                for &s in self.image_slots.get(j) {
-                    let s = s as usize;
-                    let (e, w) = (&evals[s], slot_weight(s));
-                    let y = &wy[s].1;
-                    let bp = &bpt[point_of_slot(s)];
-                    for a in 0..B {
-                        let ga = w * (e.jc[0][a] * e.v[0] + e.jc[1][a] * e.v[1]);
-                        g[a] += ga;
-                        rhs[a] += ga - (y[a][0] * bp[0] + y[a][1] * bp[1] + y[a][2] * bp[2]);
-                    }
-                }
-                (g, rhs)
-            })
-            .collect();
+                        g
+                    })
+                    .collect();
+                (udiag, grads)
+            }
+        };
         // Observed centres act on the first three parameters of their image only.
         for (k, c) in self.problem.centres.iter().enumerate() {
             let Some(f) = self.free[c.image as usize] else {
@@ -1061,6 +1037,315 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             dg,
             predicted,
         })
+    }
+}
+
+/// The data one block of the reduced system is summed from.
+struct BlockKernel<'a, const B: usize> {
+    evals: &'a [Eval<B>],
+    weights: &'a [f64],
+    slot_obs: &'a [u32],
+    wy: &'a [([[f64; B]; 3], [[f64; 3]; B])],
+    pair_slots: &'a [(u32, u32)],
+    lambda: f64,
+}
+
+impl<const B: usize> BlockKernel<'_, B> {
+    /// Block S_ij = U_ij - sum Y_a W_b^T over the slot pairs `pairs`, written row-major into
+    /// `out`; returns the diagonal of U (zero for an off-diagonal block). The summation is the
+    /// hot loop of every step: with AVX2 present it runs in a copy compiled for it (same
+    /// operations in the same order, so the same result, four lanes at a time).
+    fn block(&self, pairs: &[u32], diagonal: bool, out: &mut [f64]) -> [f64; B] {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2, checked just above.
+            return unsafe { self.block_avx2(pairs, diagonal, out) };
+        }
+        self.block_portable(pairs, diagonal, out)
+    }
+
+    /// Add slot `s`'s share of its image's gradient and reduced right-hand side to `g`.
+    #[inline(always)]
+    fn add_gradient(&self, s: usize, bp: &[f64; 3], g: &mut ([f64; B], [f64; B])) {
+        let e = &self.evals[s];
+        let w = self.weights[self.slot_obs[s] as usize];
+        let y = &self.wy[s].1;
+        for a in 0..B {
+            let ga = w * (e.jc[0][a] * e.v[0] + e.jc[1][a] * e.v[1]);
+            g.0[a] += ga;
+            g.1[a] += ga - (y[a][0] * bp[0] + y[a][1] * bp[1] + y[a][2] * bp[2]);
+        }
+    }
+
+    /// One chunk of points of the point-major sum (see [`PointMajor`]).
+    fn chunk(&self, pm: &PointMajor, chunk: usize, bpt: &[[f64; 3]], part: &mut Partial<B>) {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2, checked just above.
+            return unsafe { self.chunk_avx2(pm, chunk, bpt, part) };
+        }
+        self.chunk_portable(pm, chunk, bpt, part)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn chunk_avx2(
+        &self,
+        pm: &PointMajor,
+        chunk: usize,
+        bpt: &[[f64; 3]],
+        part: &mut Partial<B>,
+    ) {
+        self.chunk_portable(pm, chunk, bpt, part)
+    }
+
+    #[inline(always)]
+    fn chunk_portable(
+        &self,
+        pm: &PointMajor,
+        chunk: usize,
+        bpt: &[[f64; 3]],
+        part: &mut Partial<B>,
+    ) {
+        let (p0, p1, s0, s1) = pm.chunks[chunk];
+        let wy = self.wy;
+        for &(a, b, k) in &pm.pairs[p0..p1] {
+            let acc = &mut part.blocks[k as usize];
+            if a == b {
+                let a = a as usize;
+                let e = &self.evals[a];
+                let w = self.weights[self.slot_obs[a] as usize];
+                let (j0, j1) = (&e.jc[0], &e.jc[1]);
+                let ya = &wy[a].1;
+                let [w0, w1, w2] = &wy[a].0;
+                let diag = &mut part.udiag[k as usize];
+                for r in 0..B {
+                    let [y0, y1, y2] = ya[r];
+                    let (x0, x1) = (w * j0[r], w * j1[r]);
+                    diag[r] += x0 * j0[r] + x1 * j1[r];
+                    let row = &mut acc[r];
+                    for c in r..B {
+                        row[c] += x0 * j0[c] + x1 * j1[c] - (y0 * w0[c] + y1 * w1[c] + y2 * w2[c]);
+                    }
+                }
+            } else {
+                let ya = &wy[a as usize].1;
+                let [w0, w1, w2] = &wy[b as usize].0;
+                for r in 0..B {
+                    let [y0, y1, y2] = ya[r];
+                    let row = &mut acc[r];
+                    for c in 0..B {
+                        row[c] -= y0 * w0[c] + y1 * w1[c] + y2 * w2[c];
+                    }
+                }
+            }
+        }
+        for s in s0..s1 {
+            let f = pm.slot_free[s];
+            if f != u32::MAX {
+                self.add_gradient(
+                    s,
+                    &bpt[pm.slot_point[s] as usize],
+                    &mut part.grads[f as usize],
+                );
+            }
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn block_avx2(&self, pairs: &[u32], diagonal: bool, out: &mut [f64]) -> [f64; B] {
+        self.block_portable(pairs, diagonal, out)
+    }
+
+    #[inline(always)]
+    fn block_portable(&self, pairs: &[u32], diagonal: bool, out: &mut [f64]) -> [f64; B] {
+        // Accumulate in fixed-size arrays: no bounds checks, so the loops vectorise.
+        let mut acc = [[0.0; B]; B];
+        let mut diag = [0.0; B];
+        let wy = self.wy;
+        if diagonal {
+            // Only (a, a) pairs meet here (one observation per point and image), and
+            // U - Y W^T is symmetric: the upper triangle, mirrored below.
+            for &p in pairs {
+                let a = self.pair_slots[p as usize].0 as usize;
+                let e = &self.evals[a];
+                let w = self.weights[self.slot_obs[a] as usize];
+                let (j0, j1) = (&e.jc[0], &e.jc[1]);
+                let ya = &wy[a].1;
+                let [w0, w1, w2] = &wy[a].0;
+                for r in 0..B {
+                    let [y0, y1, y2] = ya[r];
+                    let (x0, x1) = (w * j0[r], w * j1[r]);
+                    diag[r] += x0 * j0[r] + x1 * j1[r];
+                    let row = &mut acc[r];
+                    for c in r..B {
+                        row[c] += x0 * j0[c] + x1 * j1[c] - (y0 * w0[c] + y1 * w1[c] + y2 * w2[c]);
+                    }
+                }
+            }
+            for r in 0..B {
+                acc[r][r] += self.lambda * diag[r];
+                for c in 0..r {
+                    acc[r][c] = acc[c][r];
+                }
+            }
+        } else {
+            for &p in pairs {
+                let (a, b) = self.pair_slots[p as usize];
+                let ya = &wy[a as usize].1;
+                let [w0, w1, w2] = &wy[b as usize].0;
+                for r in 0..B {
+                    let [y0, y1, y2] = ya[r];
+                    let row = &mut acc[r];
+                    for c in 0..B {
+                        row[c] -= y0 * w0[c] + y1 * w1[c] + y2 * w2[c];
+                    }
+                }
+            }
+        }
+        for (row, out) in acc.iter().zip(out.chunks_exact_mut(B)) {
+            out.copy_from_slice(row);
+        }
+        diag
+    }
+}
+
+/// Partial sums of one chunk of points: reduced blocks, diagonals of U, gradients.
+struct Partial<const B: usize> {
+    blocks: Vec<[[f64; B]; B]>,
+    udiag: Vec<[f64; B]>,
+    grads: Vec<([f64; B], [f64; B])>,
+}
+
+/// Point-major summation, for reduced systems that fit in cache (few images, as in most BAL
+/// and COLMAP problems): each point's slots are contiguous, so walking the pairs point by point
+/// streams the slot data through once while the whole reduced system stays in cache, instead of
+/// gathering every block's slots from all over memory. Chunks of points are fixed in advance and
+/// their partial sums added in chunk order, so the result does not depend on the threads.
+struct PointMajor {
+    /// (row slot, column slot, block) of every pair, in slot order.
+    pairs: Vec<(u32, u32, u32)>,
+    /// Each chunk's pair range and slot range.
+    chunks: Vec<(usize, usize, usize, usize)>,
+    /// Reduced-system index of each slot's image (`u32::MAX`: fixed image).
+    slot_free: Vec<u32>,
+    /// Point of each slot.
+    slot_point: Vec<u32>,
+    n_blocks: usize,
+}
+
+/// Largest reduced system (bytes of its blocks) summed point by point.
+const POINT_MAJOR_BYTES: usize = 1 << 20;
+
+impl PointMajor {
+    fn build(
+        n_blocks: usize,
+        n_slots: usize,
+        pairs: &[(u32, u32, u32, u32)],
+        block_of_pair: &[usize],
+        point_slots: &[(usize, usize)],
+        order: &[u32],
+        free_of_slot: impl Fn(usize) -> Option<u32>,
+    ) -> PointMajor {
+        let mut sorted: Vec<(u32, u32, u32)> = pairs
+            .iter()
+            .zip(block_of_pair)
+            .map(|(p, &k)| (p.2, p.3, k as u32))
+            .collect();
+        sorted.sort_unstable();
+        // Chunks big enough that adding the partial systems costs little next to the pairs.
+        let chunk_pairs = (8 * n_blocks).max(16384);
+        let mut chunks = Vec::new();
+        let (mut p_begin, mut s_begin, mut p_end) = (0, 0, 0);
+        for &i in order {
+            let s_end = point_slots[i as usize].1;
+            while p_end < sorted.len() && (sorted[p_end].0 as usize) < s_end {
+                p_end += 1;
+            }
+            if p_end - p_begin >= chunk_pairs {
+                chunks.push((p_begin, p_end, s_begin, s_end));
+                (p_begin, s_begin) = (p_end, s_end);
+            }
+        }
+        if s_begin < n_slots || p_begin < sorted.len() {
+            chunks.push((p_begin, sorted.len(), s_begin, n_slots));
+        }
+        let mut slot_point = vec![0u32; n_slots];
+        for (i, &(s0, s1)) in point_slots.iter().enumerate() {
+            slot_point[s0..s1].fill(i as u32);
+        }
+        PointMajor {
+            pairs: sorted,
+            chunks,
+            slot_free: (0..n_slots)
+                .map(|s| free_of_slot(s).unwrap_or(u32::MAX))
+                .collect(),
+            slot_point,
+            n_blocks,
+        }
+    }
+
+    /// Sum the reduced blocks into `blocks` (flat, row-major) and return the diagonals of U
+    /// per block and the gradients and reduced right-hand sides per free image.
+    fn accumulate<const B: usize>(
+        &self,
+        kernel: &BlockKernel<'_, B>,
+        diagonal_block: &[bool],
+        n_free: usize,
+        bpt: &[[f64; 3]],
+        blocks: &mut [f64],
+    ) -> (Vec<[f64; B]>, Vec<([f64; B], [f64; B])>) {
+        let parts: Vec<Partial<B>> = (0..self.chunks.len())
+            .into_par_iter()
+            .map(|c| {
+                let mut part = Partial {
+                    blocks: vec![[[0.0; B]; B]; self.n_blocks],
+                    udiag: vec![[0.0; B]; self.n_blocks],
+                    grads: vec![([0.0; B], [0.0; B]); n_free],
+                };
+                kernel.chunk(self, c, bpt, &mut part);
+                part
+            })
+            .collect();
+        let udiag: Vec<[f64; B]> = blocks
+            .par_chunks_mut(B * B)
+            .enumerate()
+            .map(|(k, out)| {
+                let mut acc = [[0.0; B]; B];
+                let mut diag = [0.0; B];
+                for part in &parts {
+                    for r in 0..B {
+                        diag[r] += part.udiag[k][r];
+                        for c in 0..B {
+                            acc[r][c] += part.blocks[k][r][c];
+                        }
+                    }
+                }
+                if diagonal_block[k] {
+                    for r in 0..B {
+                        acc[r][r] += kernel.lambda * diag[r];
+                        for c in 0..r {
+                            acc[r][c] = acc[c][r];
+                        }
+                    }
+                }
+                for (row, out) in acc.iter().zip(out.chunks_exact_mut(B)) {
+                    out.copy_from_slice(row);
+                }
+                diag
+            })
+            .collect();
+        let mut grads = vec![([0.0; B], [0.0; B]); n_free];
+        for part in &parts {
+            for (g, p) in grads.iter_mut().zip(&part.grads) {
+                for a in 0..B {
+                    g.0[a] += p.0[a];
+                    g.1[a] += p.1[a];
+                }
+            }
+        }
+        (udiag, grads)
     }
 }
 

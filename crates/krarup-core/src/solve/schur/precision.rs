@@ -662,6 +662,63 @@ mod tests {
         assert!(v.iter().all(|x| x.abs() < 1e-9), "residuals remain");
     }
 
+    /// The point-major summation (small reduced systems) and the block-by-block summation
+    /// (large ones) are two orders of the same sums: the same step, cofactors and redundancy.
+    #[test]
+    fn point_major_and_block_major_summation_agree() {
+        let projector = camera(true, &[0, 3]);
+        let problem = block(&projector, true);
+        let mut by_point = SchurModel::new(
+            problem.clone(),
+            camera(true, &[0, 3]),
+            &Options::default(),
+            StepRule::GaussNewton,
+        )
+        .unwrap();
+        let mut by_block = SchurModel::new(
+            problem,
+            projector,
+            &Options::default(),
+            StepRule::GaussNewton,
+        )
+        .unwrap();
+        assert!(
+            by_point.point_major.is_some(),
+            "a small system is summed by points"
+        );
+        by_block.point_major = None;
+        let weights: Vec<f64> = (0..by_point.groups.len())
+            .map(|k| 0.2 + (k % 7) as f64 * 0.15)
+            .collect();
+        let ones = vec![1.0; weights.len()];
+        let n: usize = by_point.groups.iter().map(|g| g.components).sum();
+        let (mut v1, mut v2) = (vec![0.0; n], vec![0.0; n]);
+        by_point.residuals(&mut v1);
+        by_block.residuals(&mut v2);
+        by_point.step(&weights, &ones, &mut v1).unwrap();
+        by_block.step(&weights, &ones, &mut v2).unwrap();
+        let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * (1.0 + a.abs().max(b.abs()));
+        for (a, b) in by_point.problem.params.iter().zip(&by_block.problem.params) {
+            assert!(
+                a.iter().zip(b).all(|(x, y)| close(*x, *y)),
+                "{a:?} vs {b:?}"
+            );
+        }
+        for (a, b) in by_point.problem.points.iter().zip(&by_block.problem.points) {
+            assert!(
+                a.iter().zip(b).all(|(x, y)| close(*x, *y)),
+                "{a:?} vs {b:?}"
+            );
+        }
+        let (c1, c2) = (
+            by_point.cofactors(&weights).unwrap(),
+            by_block.cofactors(&weights).unwrap(),
+        );
+        for (a, b) in c1.redundancy.iter().zip(&c2.redundancy) {
+            assert!(close(*a, *b), "redundancy {a} vs {b}");
+        }
+    }
+
     #[test]
     fn gauge_freedom_is_refused() {
         let projector = camera(false, &[]);
