@@ -1051,19 +1051,6 @@ struct BlockKernel<'a, const B: usize> {
 }
 
 impl<const B: usize> BlockKernel<'_, B> {
-    /// Block S_ij = U_ij - sum Y_a W_b^T over the slot pairs `pairs`, written row-major into
-    /// `out`; returns the diagonal of U (zero for an off-diagonal block). The summation is the
-    /// hot loop of every step: with AVX2 present it runs in a copy compiled for it (same
-    /// operations in the same order, so the same result, four lanes at a time).
-    fn block(&self, pairs: &[u32], diagonal: bool, out: &mut [f64]) -> [f64; B] {
-        #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2, checked just above.
-            return unsafe { self.block_avx2(pairs, diagonal, out) };
-        }
-        self.block_portable(pairs, diagonal, out)
-    }
-
     /// Add slot `s`'s share of its image's gradient and reduced right-hand side to `g`.
     #[inline(always)]
     fn add_gradient(&self, s: usize, bp: &[f64; 3], g: &mut ([f64; B], [f64; B])) {
@@ -1079,34 +1066,6 @@ impl<const B: usize> BlockKernel<'_, B> {
 
     /// One chunk of points of the point-major sum (see [`PointMajor`]).
     fn chunk(&self, pm: &PointMajor, chunk: usize, bpt: &[[f64; 3]], part: &mut Partial<B>) {
-        #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2, checked just above.
-            return unsafe { self.chunk_avx2(pm, chunk, bpt, part) };
-        }
-        self.chunk_portable(pm, chunk, bpt, part)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    unsafe fn chunk_avx2(
-        &self,
-        pm: &PointMajor,
-        chunk: usize,
-        bpt: &[[f64; 3]],
-        part: &mut Partial<B>,
-    ) {
-        self.chunk_portable(pm, chunk, bpt, part)
-    }
-
-    #[inline(always)]
-    fn chunk_portable(
-        &self,
-        pm: &PointMajor,
-        chunk: usize,
-        bpt: &[[f64; 3]],
-        part: &mut Partial<B>,
-    ) {
         let (p0, p1, s0, s1) = pm.chunks[chunk];
         let wy = self.wy;
         for &(a, b, k) in &pm.pairs[p0..p1] {
@@ -1152,14 +1111,9 @@ impl<const B: usize> BlockKernel<'_, B> {
         }
     }
 
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    unsafe fn block_avx2(&self, pairs: &[u32], diagonal: bool, out: &mut [f64]) -> [f64; B] {
-        self.block_portable(pairs, diagonal, out)
-    }
-
-    #[inline(always)]
-    fn block_portable(&self, pairs: &[u32], diagonal: bool, out: &mut [f64]) -> [f64; B] {
+    /// Block S_ij = U_ij - sum Y_a W_b^T over the slot pairs `pairs`, written row-major into
+    /// `out`; returns the diagonal of U (zero for an off-diagonal block).
+    fn block(&self, pairs: &[u32], diagonal: bool, out: &mut [f64]) -> [f64; B] {
         // Accumulate in fixed-size arrays: no bounds checks, so the loops vectorise.
         let mut acc = [[0.0; B]; B];
         let mut diag = [0.0; B];
