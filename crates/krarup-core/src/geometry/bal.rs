@@ -2,17 +2,20 @@
 //! focal length f and radial distortion k1, k2. P = R X + t, p = -P.xy / P.z,
 //! pixel = f (1 + k1 |p|^2 + k2 |p|^4) p.
 
-use super::rotation::{angle_axis_matrix, rotate_angle_axis_with_jacobian};
+use super::rotation::{angle_axis_matrix, AngleAxisRotation};
 
 /// Parameters of one BAL camera: [w1, w2, w3, t1, t2, t3, f, k1, k2].
 pub type BalParams = [f64; 9];
 
 /// Pixel coordinates of `point` seen by the camera `c`.
 pub fn bal_project(c: &BalParams, point: &[f64; 3]) -> [f64; 2] {
-    let r = angle_axis_matrix(&[c[0], c[1], c[2]]);
-    let p: [f64; 3] = std::array::from_fn(|i| {
-        r[i][0] * point[0] + r[i][1] * point[1] + r[i][2] * point[2] + c[3 + i]
-    });
+    bal_project_rotated(&AngleAxisRotation::new(&[c[0], c[1], c[2]]), c, point)
+}
+
+/// Pixel coordinates of `point` seen by the camera `c`, whose rotation is `rot`.
+pub fn bal_project_rotated(rot: &AngleAxisRotation, c: &BalParams, point: &[f64; 3]) -> [f64; 2] {
+    let rx = rot.rotate(point);
+    let p = [rx[0] + c[3], rx[1] + c[4], rx[2] + c[5]];
     let inv = 1.0 / p[2];
     let q = [-p[0] * inv, -p[1] * inv];
     let r2 = q[0] * q[0] + q[1] * q[1];
@@ -25,11 +28,18 @@ pub fn bal_project_with_jacobians(
     c: &BalParams,
     point: &[f64; 3],
 ) -> ([f64; 2], [[f64; 9]; 2], [[f64; 3]; 2]) {
-    let w = [c[0], c[1], c[2]];
-    let r = angle_axis_matrix(&w);
-    let p: [f64; 3] = std::array::from_fn(|i| {
-        r[i][0] * point[0] + r[i][1] * point[1] + r[i][2] * point[2] + c[3 + i]
-    });
+    bal_project_rotated_with_jacobians(&AngleAxisRotation::new(&[c[0], c[1], c[2]]), c, point)
+}
+
+/// Pixel coordinates with d/d(camera) and d/d(point), for the camera's rotation `rot`.
+pub fn bal_project_rotated_with_jacobians(
+    rot: &AngleAxisRotation,
+    c: &BalParams,
+    point: &[f64; 3],
+) -> ([f64; 2], [[f64; 9]; 2], [[f64; 3]; 2]) {
+    let r = &rot.r;
+    let (rx, dp_dw) = rot.rotate_with_jacobian(point);
+    let p = [rx[0] + c[3], rx[1] + c[4], rx[2] + c[5]];
     let inv = 1.0 / p[2];
     let q = [-p[0] * inv, -p[1] * inv];
     let r2 = q[0] * q[0] + q[1] * q[1];
@@ -47,7 +57,6 @@ pub fn bal_project_with_jacobians(
     let dxy_dp: [[f64; 3]; 2] = std::array::from_fn(|i| {
         std::array::from_fn(|j| dxy_dq[i][0] * dq_dp[0][j] + dxy_dq[i][1] * dq_dp[1][j])
     });
-    let (_, _, dp_dw) = rotate_angle_axis_with_jacobian(&w, point);
     let mut jc = [[0.0; 9]; 2];
     let mut jp = [[0.0; 3]; 2];
     for i in 0..2 {

@@ -6,7 +6,10 @@ mod colmap;
 mod frame;
 mod rotation;
 
-pub use bal::{bal_centre, bal_project, bal_project_with_jacobians, BalParams};
+pub use bal::{
+    bal_centre, bal_project, bal_project_rotated, bal_project_rotated_with_jacobians,
+    bal_project_with_jacobians, BalParams,
+};
 pub use calibration::{CalibratedProjection, Calibration, PARAMETERS, PARAMETER_NAMES};
 pub use colmap::{
     angle_axis_to_quaternion, quaternion_matrix, quaternion_to_angle_axis, CameraModel, Intrinsics,
@@ -14,5 +17,6 @@ pub use colmap::{
 };
 pub use frame::{FrameCamera, Projection};
 pub use rotation::{
-    angle_axis_matrix, opk_matrix, opk_matrix_derivatives, rotate_angle_axis_with_jacobian, Mat3,
+    angle_axis_matrix, opk_matrix, opk_matrix_derivatives, rotate_angle_axis_with_jacobian,
+    AngleAxisRotation, Mat3,
 };

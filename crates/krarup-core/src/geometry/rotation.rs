@@ -90,6 +90,54 @@ pub fn rotate_angle_axis_with_jacobian(w: &[f64; 3], x: &[f64; 3]) -> ([f64; 3],
     (rx, r, d)
 }
 
+/// An angle-axis rotation prepared once for all the points an image sees: R and the
+/// derivatives dR/dw_k, so that each point costs matrix products only (no trigonometry).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AngleAxisRotation {
+    /// The rotation matrix R(w).
+    pub r: Mat3,
+    /// dR/dw_k for k = 0, 1, 2.
+    pub d: [Mat3; 3],
+}
+
+impl AngleAxisRotation {
+    /// Prepare the rotation of angle-axis `w`. With x fixed, d(R x)/dw = -R [x]x M (see
+    /// [`rotate_angle_axis_with_jacobian`]); its column k is R [m_k]x x, so dR/dw_k = R [m_k]x
+    /// with m_k the k-th column of M (the identity for a vanishing angle).
+    pub fn new(w: &[f64; 3]) -> Self {
+        let r = angle_axis_matrix(w);
+        let theta2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2];
+        let m: Mat3 = if theta2 < 1e-16 {
+            std::array::from_fn(|i| std::array::from_fn(|j| if i == j { 1.0 } else { 0.0 }))
+        } else {
+            let rt_minus_i: Mat3 = std::array::from_fn(|i| {
+                std::array::from_fn(|j| r[j][i] - if i == j { 1.0 } else { 0.0 })
+            });
+            let m = mat_mul3(&rt_minus_i, &skew(w));
+            std::array::from_fn(|i| std::array::from_fn(|j| (w[i] * w[j] + m[i][j]) / theta2))
+        };
+        let d = std::array::from_fn(|k| mat_mul3(&r, &skew(&[m[0][k], m[1][k], m[2][k]])));
+        AngleAxisRotation { r, d }
+    }
+
+    /// R x.
+    pub fn rotate(&self, x: &[f64; 3]) -> [f64; 3] {
+        let r = &self.r;
+        std::array::from_fn(|i| r[i][0] * x[0] + r[i][1] * x[1] + r[i][2] * x[2])
+    }
+
+    /// R x and d(R x)/dw (3 x 3, column k the derivative with respect to w_k).
+    pub fn rotate_with_jacobian(&self, x: &[f64; 3]) -> ([f64; 3], Mat3) {
+        let mut jw = [[0.0; 3]; 3];
+        for (k, dk) in self.d.iter().enumerate() {
+            for i in 0..3 {
+                jw[i][k] = dk[i][0] * x[0] + dk[i][1] * x[1] + dk[i][2] * x[2];
+            }
+        }
+        (self.rotate(x), jw)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -102,6 +150,40 @@ mod tests {
                 let dot: f64 = (0..3).map(|k| r[k][i] * r[k][j]).sum();
                 let expected = if i == j { 1.0 } else { 0.0 };
                 assert!((dot - expected).abs() < 1e-14);
+            }
+        }
+    }
+
+    #[test]
+    fn prepared_rotation_matches_the_per_point_jacobian() {
+        let x = [0.4, -1.3, 2.2];
+        for w in [
+            [0.3, -0.2, 1.1],
+            [1e-10, 2e-10, -1e-10],
+            [0.0, 0.0, 0.0],
+            [2.9, 0.5, -0.7],
+        ] {
+            let prepared = AngleAxisRotation::new(&w);
+            let (rx, jw) = prepared.rotate_with_jacobian(&x);
+            let (want_rx, _, want_jw) = rotate_angle_axis_with_jacobian(&w, &x);
+            for i in 0..3 {
+                assert!((rx[i] - want_rx[i]).abs() < 1e-14, "{w:?}");
+                for k in 0..3 {
+                    assert!((jw[i][k] - want_jw[i][k]).abs() < 1e-9, "{w:?} {i}{k}");
+                }
+            }
+            // And against central differences of R(w) x.
+            for k in 0..3 {
+                let h = 1e-6;
+                let (mut a, mut b) = (w, w);
+                a[k] += h;
+                b[k] -= h;
+                let (ra, rb) = (angle_axis_matrix(&a), angle_axis_matrix(&b));
+                for i in 0..3 {
+                    let fd: f64 =
+                        (0..3).map(|j| (ra[i][j] - rb[i][j]) * x[j]).sum::<f64>() / (2.0 * h);
+                    assert!((fd - jw[i][k]).abs() < 1e-7, "{w:?} fd {i}{k}");
+                }
             }
         }
     }

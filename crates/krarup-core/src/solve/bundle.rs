@@ -36,7 +36,9 @@ impl FrameProjector {
 }
 
 impl Projector<6> for FrameProjector {
-    fn project(&self, image: usize, params: &[f64; 6], point: &[f64; 3]) -> [f64; 2] {
+    type Frame = ();
+    fn frame(&self, _: usize, _: &[f64; 6]) {}
+    fn project_in(&self, _: &(), image: usize, params: &[f64; 6], point: &[f64; 3]) -> [f64; 2] {
         let cal = self.calibration(image);
         if self.plain[self.camera_of[image]] {
             cal.frame().project(params, point)
@@ -45,8 +47,9 @@ impl Projector<6> for FrameProjector {
         }
     }
 
-    fn project_with_jacobians(
+    fn project_in_with_jacobians(
         &self,
+        _: &(),
         image: usize,
         params: &[f64; 6],
         point: &[f64; 3],

@@ -5,8 +5,8 @@
 use super::outcome::{Outcome, Scene};
 use super::schur::{Projector, SchurModel, SchurProblem, SharedJacobian, SharedLayout, StepRule};
 use crate::geometry::{
-    angle_axis_matrix, angle_axis_to_quaternion, quaternion_to_angle_axis,
-    rotate_angle_axis_with_jacobian, CameraModel, Intrinsics,
+    angle_axis_matrix, angle_axis_to_quaternion, quaternion_to_angle_axis, AngleAxisRotation,
+    CameraModel, Intrinsics,
 };
 use crate::io::ColmapModel;
 use crate::problem::BlockError;
@@ -77,28 +77,44 @@ impl ColmapProjector {
     }
 }
 
+/// The camera-frame point R(w) X + t of a pose [w, t].
 fn camera_point(params: &[f64; 6], point: &[f64; 3]) -> [f64; 3] {
-    let r = angle_axis_matrix(&[params[0], params[1], params[2]]);
-    std::array::from_fn(|i| {
-        r[i][0] * point[0] + r[i][1] * point[1] + r[i][2] * point[2] + params[3 + i]
-    })
+    let rx = AngleAxisRotation::new(&[params[0], params[1], params[2]]).rotate(point);
+    [rx[0] + params[3], rx[1] + params[4], rx[2] + params[5]]
 }
 
 impl Projector<6> for ColmapProjector {
-    fn project(&self, image: usize, params: &[f64; 6], point: &[f64; 3]) -> [f64; 2] {
-        let (model, k) = self.camera(image);
-        model.project(k, &camera_point(params, point))
+    type Frame = AngleAxisRotation;
+
+    fn frame(&self, _image: usize, params: &[f64; 6]) -> AngleAxisRotation {
+        AngleAxisRotation::new(&[params[0], params[1], params[2]])
     }
 
-    fn project_with_jacobians(
+    fn project_in(
         &self,
+        rot: &AngleAxisRotation,
+        image: usize,
+        params: &[f64; 6],
+        point: &[f64; 3],
+    ) -> [f64; 2] {
+        let (model, k) = self.camera(image);
+        let rx = rot.rotate(point);
+        model.project(
+            k,
+            &[rx[0] + params[3], rx[1] + params[4], rx[2] + params[5]],
+        )
+    }
+
+    fn project_in_with_jacobians(
+        &self,
+        rot: &AngleAxisRotation,
         image: usize,
         params: &[f64; 6],
         point: &[f64; 3],
     ) -> ([f64; 2], [[f64; 6]; 2], [[f64; 3]; 2]) {
         let (model, k) = self.camera(image);
-        let (rx, r, drx_dw) =
-            rotate_angle_axis_with_jacobian(&[params[0], params[1], params[2]], point);
+        let r = &rot.r;
+        let (rx, drx_dw) = rot.rotate_with_jacobian(point);
         let p = [rx[0] + params[3], rx[1] + params[4], rx[2] + params[5]];
         let (xy, dxy_dp, _) = model.project_with_jacobians(k, &p);
         let mut jc = [[0.0; 6]; 2];

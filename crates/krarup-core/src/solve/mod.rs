@@ -17,7 +17,9 @@ mod outcome;
 
 pub use outcome::{Outcome, Precision, Scene, SharedEstimate};
 
-use crate::geometry::{bal_centre, bal_project, bal_project_with_jacobians};
+use crate::geometry::{
+    bal_centre, bal_project_rotated, bal_project_rotated_with_jacobians, AngleAxisRotation,
+};
 use crate::io::BalProblem;
 use crate::problem::{Block, BlockError};
 use crate::robust::{run_schedule, DatumChoice, Options, TraceEntry};
@@ -48,16 +50,27 @@ pub fn adjust(
 pub struct BalProjector;
 
 impl Projector<9> for BalProjector {
-    fn project(&self, _image: usize, params: &[f64; 9], point: &[f64; 3]) -> [f64; 2] {
-        bal_project(params, point)
+    type Frame = AngleAxisRotation;
+    fn frame(&self, _image: usize, params: &[f64; 9]) -> AngleAxisRotation {
+        AngleAxisRotation::new(&[params[0], params[1], params[2]])
     }
-    fn project_with_jacobians(
+    fn project_in(
         &self,
+        rot: &AngleAxisRotation,
+        _image: usize,
+        params: &[f64; 9],
+        point: &[f64; 3],
+    ) -> [f64; 2] {
+        bal_project_rotated(rot, params, point)
+    }
+    fn project_in_with_jacobians(
+        &self,
+        rot: &AngleAxisRotation,
         _image: usize,
         params: &[f64; 9],
         point: &[f64; 3],
     ) -> ([f64; 2], [[f64; 9]; 2], [[f64; 3]; 2]) {
-        bal_project_with_jacobians(params, point)
+        bal_project_rotated_with_jacobians(rot, params, point)
     }
     fn centre(&self, params: &[f64; 9]) -> [f64; 3] {
         bal_centre(params)

@@ -21,15 +21,40 @@ pub use precision::Cofactors;
 
 /// A camera model: image coordinates of a point from an image's parameter block.
 pub trait Projector<const B: usize>: Sync {
+    /// What all observations of one image share (a rotation matrix, say), computed once per
+    /// image each time all observations are evaluated.
+    type Frame: Send + Sync;
+    /// The frame of image `image` with parameters `params`.
+    fn frame(&self, image: usize, params: &[f64; B]) -> Self::Frame;
+    /// Image coordinates of `point` in image `image` with parameters `params` and their frame.
+    fn project_in(
+        &self,
+        frame: &Self::Frame,
+        image: usize,
+        params: &[f64; B],
+        point: &[f64; 3],
+    ) -> [f64; 2];
+    /// Image coordinates with d/d(params) and d/d(point), in the image's frame.
+    fn project_in_with_jacobians(
+        &self,
+        frame: &Self::Frame,
+        image: usize,
+        params: &[f64; B],
+        point: &[f64; 3],
+    ) -> ([f64; 2], [[f64; B]; 2], [[f64; 3]; 2]);
     /// Image coordinates of `point` in image `image` with parameters `params`.
-    fn project(&self, image: usize, params: &[f64; B], point: &[f64; 3]) -> [f64; 2];
+    fn project(&self, image: usize, params: &[f64; B], point: &[f64; 3]) -> [f64; 2] {
+        self.project_in(&self.frame(image, params), image, params, point)
+    }
     /// Image coordinates with d/d(params) and d/d(point).
     fn project_with_jacobians(
         &self,
         image: usize,
         params: &[f64; B],
         point: &[f64; 3],
-    ) -> ([f64; 2], [[f64; B]; 2], [[f64; 3]; 2]);
+    ) -> ([f64; 2], [[f64; B]; 2], [[f64; 3]; 2]) {
+        self.project_in_with_jacobians(&self.frame(image, params), image, params, point)
+    }
     /// The projection centre of an image (for the viewing-distance estimate).
     fn centre(&self, params: &[f64; B]) -> [f64; 3];
     /// Number of parameters shared between images (free camera parameters); none by default.
@@ -607,15 +632,27 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         self.solver.is_sparse()
     }
 
+    /// The frame of every image at `params`.
+    fn frames(&self, params: &[[f64; B]]) -> Vec<P::Frame> {
+        params
+            .par_iter()
+            .enumerate()
+            .map(|(i, p)| self.projector.frame(i, p))
+            .collect()
+    }
+
     fn evaluate_slots(&self, params: &[[f64; B]], points: &[[f64; 3]]) -> Vec<Eval<B>> {
         let obs = &self.problem.observations;
+        let frames = self.frames(params);
         self.slot_obs
             .par_iter()
             .map(|&k| {
                 let o = &obs[k as usize];
-                let (xy, jc, jp) = self.projector.project_with_jacobians(
-                    o.image as usize,
-                    &params[o.image as usize],
+                let image = o.image as usize;
+                let (xy, jc, jp) = self.projector.project_in_with_jacobians(
+                    &frames[image],
+                    image,
+                    &params[image],
                     &points[o.point as usize],
                 );
                 Eval {
@@ -630,13 +667,16 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
     fn residuals_at(&self, params: &[[f64; B]], points: &[[f64; 3]], out: &mut [f64]) {
         let obs = &self.problem.observations;
         let n_obs = obs.len();
+        let frames = self.frames(params);
         out[..2 * n_obs]
             .par_chunks_mut(2)
             .zip(obs.par_iter())
             .for_each(|(v, o)| {
-                let xy = self.projector.project(
-                    o.image as usize,
-                    &params[o.image as usize],
+                let image = o.image as usize;
+                let xy = self.projector.project_in(
+                    &frames[image],
+                    image,
+                    &params[image],
                     &points[o.point as usize],
                 );
                 v[0] = o.xy[0] - xy[0];

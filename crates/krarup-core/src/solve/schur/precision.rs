@@ -353,11 +353,14 @@ mod tests {
     }
 
     impl Projector<6> for Calibrated {
-        fn project(&self, _: usize, params: &[f64; 6], point: &[f64; 3]) -> [f64; 2] {
+        type Frame = ();
+        fn frame(&self, _: usize, _: &[f64; 6]) {}
+        fn project_in(&self, _: &(), _: usize, params: &[f64; 6], point: &[f64; 3]) -> [f64; 2] {
             self.cal.project(params, point)
         }
-        fn project_with_jacobians(
+        fn project_in_with_jacobians(
             &self,
+            _: &(),
             _: usize,
             params: &[f64; 6],
             point: &[f64; 3],
