@@ -154,3 +154,128 @@ def test_structure_from_motion_precision_is_refused_with_a_reason(tmp_path):
     assert res.status in ("converged", "not_converged")
     assert res.precision["computed"] is False
     assert "datum" in res.precision["message"]
+
+
+def _least_squares(project, **settings):
+    return krarup.adjust(
+        project, method="least_squares", settings={"precision": "true", **settings}
+    )
+
+
+def _nearest_rank(x: np.ndarray, q: float) -> float:
+    s = np.sort(x)
+    return float(s[max(int(math.ceil(q * len(s))), 1) - 1])
+
+
+def test_the_local_approximation_bounds_the_exact_precision(clean_block):
+    project = krarup.read_project(clean_block)
+    exact = _least_squares(project)
+    approx = _least_squares(project, precision_method="approximate", precision_sample="100000")
+    pe, pa = exact.precision, approx.precision
+    assert pe["method"] == "exact" and "approximation" not in pe
+    assert pa["method"] == "approximate"
+    kind = np.asarray(exact.groups["kind"])
+    local = np.isin(kind, ["image", "control_xy", "control_z"])
+    assert local.all()  # the block has no GNSS centres or camera priors
+    # Redundancy numbers: upper bounds, so |w| and the MDB are too small.
+    assert np.all(pa["redundancy"] >= pe["redundancy"] - 1e-12)
+    assert np.all(np.abs(pa["w"]) <= np.abs(pe["w"]) * (1 + 1e-9))
+    assert np.all(pa["mdb"] <= pe["mdb"] * (1 + 1e-9))
+    # Standard deviations: lower bounds.
+    for table in ("images", "points"):
+        sa, se = getattr(approx, table)["sd"], getattr(exact, table)["sd"]
+        ok = np.isfinite(se)
+        assert ok.any() and np.array_equal(ok, np.isfinite(sa))
+        assert np.all(sa[ok] <= se[ok] * (1 + 1e-12))
+    # The image and control groups sum to n - 3 * points: the overstatement is known exactly.
+    components = np.where(kind == "control_z", 1, 2)
+    n_points = len(exact.points["point"])
+    assert pa["redundancy"].sum() == pytest.approx(components.sum() - 3 * n_points, abs=1e-8)
+    a = pa["approximation"]
+    assert a["redundancy_exact_sum"] == pytest.approx(exact.redundancy, abs=1e-9)
+    assert a["redundancy_overstatement_total"] == pytest.approx(
+        pa["redundancy_sum"] - pe["redundancy_sum"], abs=1e-8
+    )
+
+
+def test_the_stated_error_is_the_true_error_on_the_sample(clean_block):
+    project = krarup.read_project(clean_block)
+    exact = _least_squares(project)
+    approx = _least_squares(project, precision_method="approximate", precision_sample="40")
+    a = approx.precision["approximation"]
+    groups = a["sample_groups"]
+    assert a["sample"] == len(groups) == 40 and len(set(groups)) == 40
+    assert np.all(np.asarray(approx.groups["kind"])[groups] == "image")
+    assert np.allclose(a["sample_exact_redundancy"], exact.precision["redundancy"][groups])
+    error = approx.precision["redundancy"][groups] - exact.precision["redundancy"][groups]
+    stated = a["redundancy_error"]
+    assert stated["count"] == 40
+    assert stated["mean"] == pytest.approx(error.mean(), abs=1e-9)
+    assert stated["p95"] == pytest.approx(_nearest_rank(error, 0.95), abs=1e-9)
+    assert stated["max"] == pytest.approx(error.max(), abs=1e-9)
+    assert 0 < stated["mean"] <= stated["p95"] <= stated["max"]
+    control = a["control_groups"]
+    assert 0 < len(control) <= 10
+    assert np.all(np.isin(np.asarray(approx.groups["kind"])[control], ["control_xy", "control_z"]))
+    error = approx.precision["redundancy"][control] - exact.precision["redundancy"][control]
+    assert a["control_redundancy_error"]["mean"] == pytest.approx(error.mean(), abs=1e-9)
+    assert a["control_redundancy_error"]["max"] == pytest.approx(error.max(), abs=1e-9)
+    assert 0 <= a["point_sd_error"]["mean"] <= a["point_sd_error"]["max"] < 1
+    # The same sample on every run.
+    again = _least_squares(project, precision_method="approximate", precision_sample="40")
+    assert np.array_equal(again.precision["approximation"]["sample_groups"], groups)
+
+
+def test_auto_precision_is_exact_on_a_small_block(clean_block, tmp_path):
+    out = tmp_path / "out"
+    assert main(["adjust", str(clean_block), "--out", str(out), "--quiet", "--precision"]) == 0
+    summary = json.loads((out / "summary.json").read_text())["precision"]
+    assert summary["method"] == "exact" and "approximation" not in summary
+    assert json.loads((out / "summary.json").read_text())["options"]["precision_method"] == "auto"
+    forced = tmp_path / "forced"
+    args = ["--precision", "--set", "precision_method=approximate", "--set", "precision_sample=16"]
+    assert main(["adjust", str(clean_block), "--out", str(forced), "--quiet", *args]) == 0
+    summary = json.loads((forced / "summary.json").read_text())["precision"]
+    assert summary["method"] == "approximate"
+    approximation = summary["approximation"]
+    assert approximation["sample"] == 16
+    assert set(approximation["redundancy_error"]) == {"count", "mean", "p95", "max"}
+    assert approximation["redundancy_overstatement_total"] > 0
+    assert {"redundancy", "w", "mdb"} <= set(rows(forced / "observations.csv")[0])
+
+
+def test_an_unknown_precision_method_is_refused(clean_block):
+    with pytest.raises(krarup.OptionsError, match="precision_method.*exact, approximate or auto"):
+        krarup.adjust(krarup.read_project(clean_block), settings={"precision_method": "fast"})
+    with pytest.raises(krarup.OptionsError, match="precision_sample"):
+        krarup.adjust(krarup.read_project(clean_block), settings={"precision_sample": "-1"})
+
+
+def test_project_toml_sets_the_approximation_and_a_free_datum_keeps_its_bounds(
+    clean_block, tmp_path
+):
+    folder = tmp_path / "free"
+    shutil.copytree(clean_block, folder)
+    toml = folder / "project.toml"
+    toml.write_text(
+        toml.read_text()
+        + '\n[adjustment]\ndatum = "free"\nprecision = true\n'
+        + 'precision_method = "approximate"\nprecision_sample = 8\n'
+    )
+    project = krarup.read_project(folder)
+    approx = krarup.adjust(project, method="least_squares")
+    pa = approx.precision
+    assert pa["method"] == "approximate" and pa["approximation"]["sample"] == 8
+    exact = _least_squares(project, precision_method="exact")
+    pe = exact.precision
+    assert pe["method"] == "exact"
+    # Seven held parameters: the overstatement is the free image unknowns less them.
+    n_images = len(exact.images["image"])
+    assert pa["approximation"]["redundancy_overstatement_total"] == pytest.approx(
+        6 * n_images - 7, abs=1e-6
+    )
+    assert np.all(pa["redundancy"] >= pe["redundancy"] - 1e-12)
+    sa, se = approx.points["sd"], exact.points["sd"]
+    assert np.all(sa <= se * (1 + 1e-12))
+    groups = pa["approximation"]["sample_groups"]
+    assert np.allclose(pa["approximation"]["sample_exact_redundancy"], pe["redundancy"][groups])

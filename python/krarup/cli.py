@@ -104,9 +104,16 @@ def _run_adjust(project_path, out, method, settings, threads, quiet, export=None
         pr = result.precision
         if pr["computed"]:
             print(
-                f"precision: redundancy numbers sum to {pr['redundancy_sum']:.6g} "
-                f"({pr['seconds']:.3g} s)"
+                f"precision ({pr['method']}): redundancy numbers sum to "
+                f"{pr['redundancy_sum']:.6g} ({pr['seconds']:.3g} s)"
             )
+            error = pr.get("approximation", {}).get("redundancy_error")
+            if error:
+                print(
+                    f"precision: redundancy numbers overstated by {error['mean']:.3g} on "
+                    f"average, at most {error['max']:.3g} ({error['count']} groups sampled); "
+                    "standard deviations are lower bounds"
+                )
         else:
             print(f"precision: not computed: {pr['message']}")
     if project.format != "project":

@@ -375,8 +375,9 @@ impl PyResult_ {
         self.outcome.warnings.clone()
     }
     /// Precision and reliability (option `precision`): None when not asked for; otherwise a
-    /// dict with `computed`, and either `message` or `redundancy_sum`, `seconds` and, per
-    /// group, `redundancy`, `w`, `tau`, `mdb`, `mdb_effect`.
+    /// dict with `computed`, and either `message` or `method` (exact or approximate),
+    /// `redundancy_sum`, `seconds`, per group `redundancy`, `w`, `tau`, `mdb`, `mdb_effect`,
+    /// and for the approximation `approximation` (its sample and measured error).
     #[getter]
     fn precision<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyDict>>> {
         let Some(precision) = &self.outcome.precision else {
@@ -390,8 +391,12 @@ impl PyResult_ {
             }
             Ok(p) => {
                 d.set_item("computed", true)?;
+                d.set_item("method", p.method.name())?;
                 d.set_item("redundancy_sum", p.redundancy_sum)?;
                 d.set_item("seconds", p.seconds)?;
+                if let Some(a) = &p.approximation {
+                    d.set_item("approximation", approximation_dict(py, a)?)?;
+                }
                 let column = |f: fn(&krarup_core::robust::GroupReliability) -> f64| {
                     PyArray1::from_vec(py, p.groups.iter().map(f).collect())
                 };
@@ -627,4 +632,50 @@ fn _krarup(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("OPTION_NAMES", Options::NAMES.to_vec())?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
+}
+
+/// The local approximation's sample and stated error, for `Result.precision`.
+fn approximation_dict<'py>(
+    py: Python<'py>,
+    a: &krarup_core::solve::Approximation,
+) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    let summary = |e: &krarup_core::robust::ErrorSummary| -> PyResult<Option<Bound<'py, PyDict>>> {
+        if e.count == 0 {
+            return Ok(None);
+        }
+        let s = PyDict::new(py);
+        s.set_item("count", e.count)?;
+        s.set_item("mean", e.mean)?;
+        s.set_item("p95", e.p95)?;
+        s.set_item("max", e.max)?;
+        Ok(Some(s))
+    };
+    d.set_item("sample", a.groups.len())?;
+    d.set_item("sample_seed", krarup_core::solve::SAMPLE_SEED)?;
+    d.set_item(
+        "sample_groups",
+        PyArray1::from_vec(py, a.groups.iter().map(|&g| g as i64).collect()),
+    )?;
+    d.set_item(
+        "sample_exact_redundancy",
+        PyArray1::from_slice(py, &a.exact_redundancy),
+    )?;
+    d.set_item("redundancy_error", summary(&a.redundancy_error)?)?;
+    d.set_item(
+        "control_groups",
+        PyArray1::from_vec(py, a.control_groups.iter().map(|&g| g as i64).collect()),
+    )?;
+    d.set_item(
+        "control_redundancy_error",
+        summary(&a.control_redundancy_error)?,
+    )?;
+    d.set_item("point_sd_error", summary(&a.point_sd_error)?)?;
+    d.set_item("image_sd_error", summary(&a.image_sd_error)?)?;
+    d.set_item("redundancy_exact_sum", a.redundancy_exact_sum)?;
+    d.set_item(
+        "redundancy_overstatement_total",
+        a.redundancy_overstatement_total,
+    )?;
+    Ok(d)
 }

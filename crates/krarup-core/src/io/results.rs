@@ -189,7 +189,11 @@ pub fn write_results(
     if let Some(precision) = &outcome.precision {
         let value = match precision {
             Ok(p) => {
-                json!({"computed": true, "redundancy_sum": p.redundancy_sum, "seconds": p.seconds, "delta0": DELTA0, "w_critical": W_CRITICAL, "sigma0_scales": "standard deviations are sigma0 times the square roots of the cofactors"})
+                let mut value = json!({"computed": true, "method": p.method.name(), "redundancy_sum": p.redundancy_sum, "seconds": p.seconds, "delta0": DELTA0, "w_critical": W_CRITICAL, "sigma0_scales": "standard deviations are sigma0 times the square roots of the cofactors"});
+                if let Some(a) = &p.approximation {
+                    value["approximation"] = approximation_json(a);
+                }
+                value
             }
             Err(m) => json!({"computed": false, "message": m}),
         };
@@ -372,4 +376,28 @@ pub(crate) fn write_all<C: AsRef<[u8]>>(
         written.push(target);
     }
     Ok(written)
+}
+
+/// What summary.json says about the local approximation: its bounds, and its error measured
+/// on the sample (statistics null when nothing was sampled).
+fn approximation_json(a: &crate::solve::Approximation) -> serde_json::Value {
+    let summary = |e: &crate::robust::ErrorSummary| {
+        if e.count == 0 {
+            serde_json::Value::Null
+        } else {
+            json!({"count": e.count, "mean": e.mean, "p95": e.p95, "max": e.max})
+        }
+    };
+    json!({
+        "sample": a.groups.len(),
+        "sample_seed": crate::solve::SAMPLE_SEED,
+        "redundancy_error": summary(&a.redundancy_error),
+        "control_sample": a.control_groups.len(),
+        "control_redundancy_error": summary(&a.control_redundancy_error),
+        "point_sd_error": summary(&a.point_sd_error),
+        "image_sd_error": summary(&a.image_sd_error),
+        "redundancy_exact_sum": a.redundancy_exact_sum,
+        "redundancy_overstatement_total": a.redundancy_overstatement_total,
+        "bounds": "standard deviations are lower bounds (the shared camera parameters' are exact); redundancy numbers of image and control groups are upper bounds, so |w| and mdb are too small; redundancy_error is r_approx - r_exact, the sd errors are 1 - sd_approx / sd_exact",
+    })
 }

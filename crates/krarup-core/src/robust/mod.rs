@@ -5,8 +5,11 @@ mod reliability;
 mod schedule;
 mod weight;
 
-pub use options::{DatumChoice, IntrinsicsChoice, LinearSolver, Method, Options};
-pub use reliability::{reliability, GroupReliability, DELTA0, W_CRITICAL};
+pub use options::{
+    DatumChoice, IntrinsicsChoice, LinearSolver, Method, Options, PrecisionMethod,
+    EXACT_PRECISION_LIMIT,
+};
+pub use reliability::{reliability, ErrorSummary, GroupReliability, DELTA0, W_CRITICAL};
 pub use schedule::{
     run_schedule, Adjustment, GroupInfo, GroupKind, Model, ModelFailure, Phase, Status, StepReport,
     TraceEntry,

@@ -184,6 +184,68 @@ impl FromStr for LinearSolver {
     }
 }
 
+/// How the precision output is computed (option `precision_method`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PrecisionMethod {
+    /// Exact while the free reduced unknowns are at most [`EXACT_PRECISION_LIMIT`],
+    /// approximate above.
+    Auto,
+    /// The inverse of the normal equations on the pattern of the reduced system (cost about
+    /// the square of the number of images).
+    Exact,
+    /// The local approximation (cameras known for the points, block Jacobi for the images),
+    /// with its error measured on a sample of groups (`precision_sample`).
+    Approximate,
+}
+
+/// `precision_method = auto` computes the exact precision up to this many free reduced
+/// unknowns (free images times the unknowns per image: 3,333 frame images) and the local
+/// approximation above: the exact inverse costs about the square of this number.
+pub const EXACT_PRECISION_LIMIT: usize = 20_000;
+
+impl PrecisionMethod {
+    const ALL: [PrecisionMethod; 3] = [
+        PrecisionMethod::Auto,
+        PrecisionMethod::Exact,
+        PrecisionMethod::Approximate,
+    ];
+    /// The option's value.
+    pub fn name(self) -> &'static str {
+        match self {
+            PrecisionMethod::Auto => "auto",
+            PrecisionMethod::Exact => "exact",
+            PrecisionMethod::Approximate => "approximate",
+        }
+    }
+    /// Whether a system with `reduced_unknowns` free image unknowns gets the approximation.
+    pub fn approximates(self, reduced_unknowns: usize) -> bool {
+        match self {
+            PrecisionMethod::Auto => reduced_unknowns > EXACT_PRECISION_LIMIT,
+            PrecisionMethod::Exact => false,
+            PrecisionMethod::Approximate => true,
+        }
+    }
+}
+
+impl fmt::Display for PrecisionMethod {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for PrecisionMethod {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        PrecisionMethod::ALL
+            .into_iter()
+            .find(|m| m.name() == s)
+            .ok_or_else(|| {
+                format!("option 'precision_method': unknown value '{s}' (expected exact, approximate or auto)")
+            })
+    }
+}
+
 /// Options of an adjustment. Every field is a named option that project.toml
 /// `[adjustment]` and `--set name=value` can change.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -273,6 +335,12 @@ pub struct Options {
     /// Also compute standard deviations, redundancy numbers and reliability (needs the inverse
     /// of the normal equations; the method itself does not).
     pub precision: bool,
+    /// How the precision is computed: exact, approximate or auto (exact up to
+    /// [`EXACT_PRECISION_LIMIT`] free reduced unknowns).
+    pub precision_method: PrecisionMethod,
+    /// Approximate precision: image groups whose exact redundancy numbers are computed to
+    /// measure the approximation's error (seeded sample; 0: not measured).
+    pub precision_sample: usize,
     /// COLMAP models: which intrinsics to estimate.
     pub intrinsics: IntrinsicsChoice,
     /// Projects: the datum.
@@ -326,6 +394,8 @@ impl Default for Options {
             cg_max_iterations: 500,
             max_damping_retries: 10,
             precision: false,
+            precision_method: PrecisionMethod::Auto,
+            precision_sample: 256,
             intrinsics: IntrinsicsChoice::None,
             datum: DatumChoice::Control,
             sigma0_floor: 1e-9,
@@ -363,7 +433,7 @@ fn parse_bool(name: &str, value: &str) -> Result<bool, String> {
 
 impl Options {
     /// The names of all options, as accepted by [`Options::set`].
-    pub const NAMES: [&'static str; 44] = [
+    pub const NAMES: [&'static str; 46] = [
         "method",
         "ls_iterations",
         "ls_max_iterations",
@@ -405,6 +475,8 @@ impl Options {
         "cg_max_iterations",
         "max_damping_retries",
         "precision",
+        "precision_method",
+        "precision_sample",
         "intrinsics",
         "datum",
         "sigma0_floor",
@@ -456,6 +528,8 @@ impl Options {
             "cg_max_iterations" => self.cg_max_iterations = parse_count(name, v)?,
             "max_damping_retries" => self.max_damping_retries = parse_count(name, v)?,
             "precision" => self.precision = parse_bool(name, v)?,
+            "precision_method" => self.precision_method = v.trim().parse()?,
+            "precision_sample" => self.precision_sample = parse_count(name, v)?,
             "intrinsics" => self.intrinsics = v.trim().parse()?,
             "datum" => self.datum = v.trim().parse()?,
             "sigma0_floor" => self.sigma0_floor = parse_number(name, v)?,
@@ -645,6 +719,12 @@ mod tests {
             assert_eq!(o.method, m);
             o.validate().unwrap();
         }
+        let err = o.set("precision_method", "fast").unwrap_err();
+        assert!(
+            err.contains("precision_method") && err.contains("exact, approximate or auto"),
+            "{err}"
+        );
+        assert!(o.set("precision_sample", "-1").is_err());
         assert!(o
             .set("no_such", "1")
             .unwrap_err()

@@ -66,6 +66,45 @@ pub fn reliability(
         .collect()
 }
 
+/// Mean, 95th percentile and maximum of a sample of errors (of an approximation against the
+/// exact values on the same groups).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ErrorSummary {
+    /// Size of the sample.
+    pub count: usize,
+    /// Mean error.
+    pub mean: f64,
+    /// 95th percentile (nearest rank).
+    pub p95: f64,
+    /// Largest error.
+    pub max: f64,
+}
+
+impl ErrorSummary {
+    /// The summary of `errors`; NaN statistics for an empty sample.
+    pub fn of(errors: &[f64]) -> ErrorSummary {
+        let mut sorted = errors.to_vec();
+        sorted.sort_by(f64::total_cmp);
+        let n = sorted.len();
+        if n == 0 {
+            return ErrorSummary {
+                count: 0,
+                mean: f64::NAN,
+                p95: f64::NAN,
+                max: f64::NAN,
+            };
+        }
+        // Nearest rank: the smallest value with at least 95 % of the sample at or below it.
+        let rank = (0.95 * n as f64).ceil() as usize;
+        ErrorSummary {
+            count: n,
+            mean: sorted.iter().sum::<f64>() / n as f64,
+            p95: sorted[rank.clamp(1, n) - 1],
+            max: sorted[n - 1],
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -86,6 +125,15 @@ mod tests {
         assert!((q.tau - 0.5 * 0.02 / (0.01 * 0.5f64.sqrt())).abs() < 1e-12);
         assert!((q.mdb - 4.13 * 0.01 / 0.5f64.sqrt()).abs() < 1e-12);
         assert!((q.mdb_effect - q.mdb * 0.3).abs() < 1e-12);
+    }
+
+    #[test]
+    fn error_summary_uses_the_nearest_rank() {
+        let errors: Vec<f64> = (1..=40).rev().map(f64::from).collect();
+        let s = ErrorSummary::of(&errors);
+        assert_eq!((s.count, s.p95, s.max), (40, 38.0, 40.0));
+        assert!((s.mean - 20.5).abs() < 1e-12);
+        assert!(ErrorSummary::of(&[]).mean.is_nan());
     }
 
     #[test]

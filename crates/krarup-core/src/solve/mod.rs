@@ -10,7 +10,8 @@ pub use bundle::{bundle_model, write_back, BundleModel, FrameProjector};
 pub use colmap::{adjust_colmap, ColmapProjector};
 pub use reduced::{BlockPattern, ReducedSolver};
 pub use schur::{
-    Cofactors, Observation, PointControl, Projector, SchurModel, SchurProblem, StepRule, Timings,
+    Approximation, Cofactors, Observation, PointControl, Projector, SchurModel, SchurProblem,
+    StepRule, Timings, SAMPLE_SEED,
 };
 
 mod outcome;

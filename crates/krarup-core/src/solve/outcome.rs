@@ -1,13 +1,15 @@
 //! The outcome of an adjustment, whatever the input was: the schedule's result, the adjusted
 //! scene, and the tables the results folder and the bindings read.
 
-use super::schur::{Projector, SchurModel, Timings};
+use super::schur::{Approximation, Projector, SchurModel, Timings};
 use crate::geometry::PARAMETER_NAMES;
 use crate::io::{BalProblem, ColmapModel};
 use crate::problem::Block;
 use std::time::Instant;
 
-use crate::robust::{reliability, Adjustment, GroupKind, GroupReliability, Model, Options};
+use crate::robust::{
+    reliability, Adjustment, GroupKind, GroupReliability, Model, Options, PrecisionMethod,
+};
 
 /// The adjusted input.
 #[derive(Debug, Clone)]
@@ -123,6 +125,10 @@ pub struct Precision {
     pub redundancy_sum: f64,
     /// Seconds spent on the inverse.
     pub seconds: f64,
+    /// How it was computed: exact, or approximate (option `precision_method`).
+    pub method: PrecisionMethod,
+    /// The approximation's bounds and its error measured on a sample (approximate only).
+    pub approximation: Option<Approximation>,
 }
 
 impl Precision {
@@ -147,7 +153,15 @@ impl Precision {
                 g.ap * p.clamp(options.normal_weight_floor, options.normal_weight_ceiling)
             })
             .collect();
-        let cof = model.cofactors(&weights).map_err(|f| f.message)?;
+        let approximate = options
+            .precision_method
+            .approximates(model.reduced_unknowns());
+        let cof = if approximate {
+            model.approximate_cofactors(&weights, options.precision_sample)
+        } else {
+            model.cofactors(&weights)
+        }
+        .map_err(|f| f.message)?;
         let s0 = adjustment.sigma0;
         let images = cof
             .images
@@ -173,6 +187,12 @@ impl Precision {
             groups,
             redundancy_sum: cof.redundancy.iter().sum(),
             seconds: t0.elapsed().as_secs_f64(),
+            method: if approximate {
+                PrecisionMethod::Approximate
+            } else {
+                PrecisionMethod::Exact
+            },
+            approximation: cof.approximation,
         })
     }
 }

@@ -301,6 +301,112 @@ impl ReducedSolver {
     }
 }
 
+/// A right-hand side with few nonzeros: (unknown, value) pairs.
+pub type SparseVector = Vec<(usize, f64)>;
+
+impl ReducedSolver {
+    /// r^T S^-1 r for each right-hand side, with one factorisation (solves a few columns at a
+    /// time, in parallel): the quadratic forms that exact cofactors of single groups need.
+    pub fn quadratic_forms(
+        &mut self,
+        blocks: &[f64],
+        rhs: &[SparseVector],
+    ) -> Result<Vec<f64>, NotPositiveDefinite> {
+        let pattern = &self.pattern;
+        let n = pattern.n * pattern.b;
+        if n == 0 || rhs.is_empty() {
+            return Ok(vec![0.0; rhs.len()]);
+        }
+        let dense_of = |r: &SparseVector| {
+            let mut x = vec![0.0; n];
+            for &(i, v) in r {
+                x[i] += v;
+            }
+            x
+        };
+        let form = |r: &SparseVector, x: &dyn Fn(usize) -> f64| -> f64 {
+            r.iter().map(|&(i, v)| v * x(i)).sum()
+        };
+        if let Factor::Iterative {
+            tolerance,
+            max_iterations,
+        } = self.factor
+        {
+            let mut out = Vec::with_capacity(rhs.len());
+            for r in rhs {
+                let (x, iterations) =
+                    pcg(pattern, blocks, &dense_of(r), tolerance, max_iterations)?;
+                self.cg_iterations += iterations;
+                out.push(form(r, &|i| x[i]));
+            }
+            return Ok(out);
+        }
+        const COLUMNS: usize = 16;
+        let forms = |solve: &(dyn Fn(faer::MatMut<'_, f64>) + Sync)| -> Vec<f64> {
+            rhs.par_chunks(COLUMNS)
+                .flat_map_iter(|chunk| {
+                    let mut x = Mat::<f64>::zeros(n, chunk.len());
+                    for (c, r) in chunk.iter().enumerate() {
+                        for &(i, v) in r {
+                            x[(i, c)] += v;
+                        }
+                    }
+                    solve(x.as_mut());
+                    chunk
+                        .iter()
+                        .enumerate()
+                        .map(|(c, r)| form(r, &|i| x[(i, c)]))
+                        .collect::<Vec<_>>()
+                })
+                .collect()
+        };
+        if matches!(self.factor, Factor::Dense) {
+            let llt = dense_matrix(pattern, blocks)
+                .llt(Side::Lower)
+                .map_err(dense_error)?;
+            return Ok(forms(&|x| llt.solve_in_place(x)));
+        }
+        let built;
+        let (symbolic, llt_symbolic, source) = match &self.factor {
+            Factor::Sparse {
+                symbolic,
+                llt_symbolic,
+                source,
+                ..
+            } => (symbolic, llt_symbolic, source),
+            _ => {
+                built =
+                    sparse_structure(pattern).map_err(|_| NotPositiveDefinite { index: None })?;
+                (&built.0, &built.1, &built.2)
+            }
+        };
+        let values: Vec<f64> = source.iter().map(|&k| blocks[k]).collect();
+        let mat = SparseColMatRef::new(symbolic.as_ref(), &values);
+        let llt = SparseLlt::try_new_with_symbolic(llt_symbolic.clone(), mat, Side::Upper)
+            .map_err(sparse_error)?;
+        Ok(forms(&|x| llt.solve_in_place(x)))
+    }
+
+    /// The inverse of the diagonal block of image `j` (row-major b x b), or `None` when that
+    /// block is not positive definite: the block-Jacobi approximation of (S^-1)_jj.
+    pub fn diagonal_block_inverse(&self, blocks: &[f64], j: usize) -> Option<Vec<f64>> {
+        let b = self.pattern.b;
+        let k = self.pattern.diagonal(j);
+        let l = cholesky(&blocks[k * b * b..(k + 1) * b * b], b)?;
+        let mut inverse = vec![0.0; b * b];
+        let mut column = vec![0.0; b];
+        for c in 0..b {
+            column.fill(0.0);
+            column[c] = 1.0;
+            cholesky_solve(&l, b, &mut column);
+            for r in 0..b {
+                inverse[r * b + c] = column[r];
+            }
+        }
+        Some(inverse)
+    }
+}
+
 /// The scalar upper-triangle structure of a block pattern, its symbolic Cholesky, and for each
 /// scalar nonzero its index in the flat block storage.
 fn sparse_structure(
@@ -601,5 +707,47 @@ mod tests {
             .unwrap()
             .solve(&blocks, &rhs)
             .is_err());
+    }
+
+    #[test]
+    fn quadratic_forms_and_diagonal_inverses_match_the_dense_inverse() {
+        let (pattern, blocks, _) = example();
+        let inverse = dense_matrix(&pattern, &blocks)
+            .llt(Side::Lower)
+            .unwrap()
+            .inverse();
+        let rhs: Vec<SparseVector> = vec![
+            vec![(0, 1.0)],
+            vec![(3, 0.5), (7, -2.0), (7, 0.5), (16, 1.0)],
+            vec![(11, 1.0), (12, 1.0)],
+        ];
+        let want = |r: &SparseVector| {
+            let mut x = [0.0; 18];
+            for &(i, v) in r {
+                x[i] += v;
+            }
+            (0..18)
+                .map(|i| (0..18).map(|j| x[i] * inverse[(i, j)] * x[j]).sum::<f64>())
+                .sum::<f64>()
+        };
+        for kind in [SolverKind::Dense, SolverKind::Sparse] {
+            let mut solver = ReducedSolver::new(pattern.clone(), kind).unwrap();
+            let got = solver.quadratic_forms(&blocks, &rhs).unwrap();
+            for (g, r) in got.iter().zip(&rhs) {
+                assert!(
+                    (g - want(r)).abs() < 1e-12 * want(r).abs(),
+                    "{g} vs {}",
+                    want(r)
+                );
+            }
+        }
+        let solver = ReducedSolver::new(pattern.clone(), SolverKind::Dense).unwrap();
+        let d = solver.diagonal_block_inverse(&blocks, 2).unwrap();
+        // Block 2 is uncoupled: its diagonal inverse is the exact one.
+        for r in 0..6 {
+            for c in 0..6 {
+                assert!((d[r * 6 + c] - inverse[(12 + r, 12 + c)]).abs() < 1e-14);
+            }
+        }
     }
 }

@@ -9,6 +9,7 @@ use rayon::prelude::*;
 use super::reduced::{BlockPattern, ReducedSolver, SolverKind};
 use super::small::inverse_spd3;
 
+mod approximate;
 mod border;
 mod precision;
 
@@ -16,6 +17,7 @@ use crate::problem::BlockError;
 use crate::robust::{
     GroupInfo, GroupKind, LinearSolver, Model, ModelFailure, Options, Status, StepReport,
 };
+pub use approximate::{Approximation, SAMPLE_SEED};
 pub use border::{SharedJacobian, SharedLayout, SharedPrior};
 pub use precision::Cofactors;
 

@@ -6,7 +6,8 @@
 
 use rayon::prelude::*;
 
-use super::{border, Eval, Projector, SchurModel};
+use super::approximate::Approximation;
+use super::{border, Eval, Projector, SchurModel, SharedJacobian};
 use crate::robust::{ModelFailure, Status};
 
 /// Cofactors (inverse normal-equation blocks; times sigma0^2: covariances) and redundancy.
@@ -23,6 +24,8 @@ pub struct Cofactors<const B: usize> {
     /// Per group: the largest displacement of its object point caused by a bias of one unit
     /// (observation units) on one of its components.
     pub point_influence: Vec<f64>,
+    /// `None`: exact; otherwise the local approximation's bounds and its measured error.
+    pub approximation: Option<Approximation>,
 }
 
 /// What one point contributes: its cofactor, and per slot (redundancy, influence).
@@ -37,6 +40,24 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
     /// `weights` (one per group, as `step` gets them). Needs a datum: a problem with gauge
     /// freedom (structure from motion) has no unique inverse and is refused.
     pub fn cofactors(&mut self, weights: &[f64]) -> Result<Cofactors<B>, ModelFailure> {
+        let (evals, shared) = self.linearise_for_cofactors(weights)?;
+        let sinv = self
+            .solver
+            .inverse_blocks(&self.block_buffer)
+            .map_err(|_| ModelFailure {
+                kind: Status::Singular,
+                message: "the reduced normal equations are singular: no precision without a datum"
+                    .to_string(),
+            })?;
+        self.exact_cofactors(weights, &evals, &shared, &sinv)
+    }
+
+    /// The Jacobians at the current estimate, and the reduced system (S, Y = W V^-1, V^-1 and
+    /// the border) built for `weights` without damping; refused without a datum.
+    pub(super) fn linearise_for_cofactors(
+        &mut self,
+        weights: &[f64],
+    ) -> Result<(Vec<Eval<B>>, Vec<SharedJacobian>), ModelFailure> {
         if self.problem.gauge_freedom > 0 {
             return Err(ModelFailure {
                 kind: Status::Singular,
@@ -51,14 +72,16 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         // The linear solve builds S, W^T, Y = W V^-1 and V^-1 for these weights.
         let shared = self.evaluate_shared(&self.problem.params, &self.problem.points);
         self.solve_corrections(&evals, &shared, weights, &vec![0.0; n_components], 0.0)?;
-        let sinv = self
-            .solver
-            .inverse_blocks(&self.block_buffer)
-            .map_err(|_| ModelFailure {
-                kind: Status::Singular,
-                message: "the reduced normal equations are singular: no precision without a datum"
-                    .to_string(),
-            })?;
+        Ok((evals, shared))
+    }
+
+    fn exact_cofactors(
+        &self,
+        weights: &[f64],
+        evals: &[Eval<B>],
+        shared: &[SharedJacobian],
+        sinv: &[f64],
+    ) -> Result<Cofactors<B>, ModelFailure> {
         let pattern = self.solver.pattern();
         let bb = B * B;
         let k_all = self.n_shared;
@@ -330,6 +353,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             shared: m_inv.clone(),
             redundancy,
             point_influence,
+            approximation: None,
         })
     }
 }
@@ -344,7 +368,7 @@ mod tests {
     };
     use super::*;
     use crate::geometry::{Calibration, FrameCamera};
-    use crate::robust::{Model, Options};
+    use crate::robust::{ErrorSummary, Model, Options};
 
     /// One calibrated camera for all images; `free` of its parameters are shared unknowns.
     struct Calibrated {
@@ -641,6 +665,146 @@ mod tests {
         // principal distance, K1, K2, P1, with and without an a priori sigma on the first.
         check_against_dense(&[0, 3, 4, 6], false);
         check_against_dense(&[0, 3, 4, 6], true);
+    }
+
+    /// The local approximation against the exact cofactors (themselves checked against the
+    /// dense inverse above): the bounds, the sum identity, and the measured error.
+    fn check_approximation(free: &[usize], priors: bool) {
+        let projector = camera(true, free);
+        let mut problem = block(&projector, true);
+        if priors {
+            problem.shared_priors = vec![SharedPrior {
+                index: 0,
+                value: 0.0,
+                ap: 2.0,
+            }];
+        }
+        let mut model = SchurModel::new(
+            problem.clone(),
+            projector,
+            &Options::default(),
+            StepRule::GaussNewton,
+        )
+        .unwrap();
+        let weights: Vec<f64> = model.groups.iter().map(|g| g.ap * 1.3).collect();
+        let exact = model.cofactors(&weights).unwrap();
+        let approx = model.approximate_cofactors(&weights, 1000).unwrap();
+        assert!(exact.approximation.is_none());
+        let a = approx.approximation.clone().unwrap();
+        let n_obs = problem.observations.len();
+        let n_control = problem.control.len();
+        // Image and control groups: upper bounds; their sum is n - 3 * points.
+        for g in 0..n_obs + n_control {
+            assert!(
+                approx.redundancy[g] >= exact.redundancy[g] - 1e-12,
+                "group {g}: {} < {}",
+                approx.redundancy[g],
+                exact.redundancy[g]
+            );
+        }
+        let components: usize = model.groups[..n_obs + n_control]
+            .iter()
+            .map(|g| g.components)
+            .sum();
+        let local: f64 = approx.redundancy[..n_obs + n_control].iter().sum();
+        assert!(
+            (local - (components - 3 * 9) as f64).abs() < 1e-9,
+            "{local}"
+        );
+        // The overstatement is known exactly: the approximate sum less n - u.
+        let exact_sum: f64 = exact.redundancy.iter().sum();
+        assert!((a.redundancy_exact_sum - exact_sum).abs() < 1e-8);
+        let approx_sum: f64 = approx.redundancy.iter().sum();
+        assert!((a.redundancy_overstatement_total - (approx_sum - exact_sum)).abs() < 1e-8);
+        // The sds are lower bounds; the shared parameters' are exact.
+        for im in 1..4 {
+            let (qa, qe) = (approx.images[im].unwrap(), exact.images[im].unwrap());
+            for k in 0..6 {
+                assert!(qa[k][k] <= qe[k][k] * (1.0 + 1e-12), "image {im} {k}");
+            }
+        }
+        for p in 0..9 {
+            for k in [0, 4, 8] {
+                assert!(approx.points[p][k] <= exact.points[p][k] * (1.0 + 1e-12));
+            }
+        }
+        for (x, y) in approx.shared.iter().zip(&exact.shared) {
+            assert!((x - y).abs() <= 1e-12 * y.abs().max(1e-30));
+        }
+        // Everything sampled: the stated error is the true one.
+        assert_eq!(a.groups, (0..n_obs).collect::<Vec<_>>());
+        let mut true_errors = Vec::new();
+        for (&g, &r) in a.groups.iter().zip(&a.exact_redundancy) {
+            assert!((r - exact.redundancy[g]).abs() < 1e-9, "group {g}");
+            true_errors.push(approx.redundancy[g] - exact.redundancy[g]);
+        }
+        let want = ErrorSummary::of(&true_errors);
+        let e = a.redundancy_error;
+        assert_eq!(e.count, n_obs);
+        for (got, want) in [(e.mean, want.mean), (e.p95, want.p95), (e.max, want.max)] {
+            assert!((got - want).abs() < 1e-9, "{got} vs {want}");
+        }
+        assert!(e.max > 1e-3, "the approximation should not be exact here");
+        // Control groups: a quarter of the sample, here all six.
+        assert_eq!(
+            a.control_groups,
+            (n_obs..n_obs + n_control).collect::<Vec<_>>()
+        );
+        let control_errors: Vec<f64> = a
+            .control_groups
+            .iter()
+            .map(|&g| approx.redundancy[g] - exact.redundancy[g])
+            .collect();
+        let want = ErrorSummary::of(&control_errors);
+        let c = a.control_redundancy_error;
+        assert!((c.mean - want.mean).abs() < 1e-9 && (c.max - want.max).abs() < 1e-9);
+        let point_errors: Vec<f64> = (0..9)
+            .flat_map(|p| {
+                let (qa, qe) = (approx.points[p], exact.points[p]);
+                [0, 4, 8].map(|k| 1.0 - (qa[k] / qe[k]).sqrt())
+            })
+            .collect();
+        let want = ErrorSummary::of(&point_errors);
+        assert_eq!(a.point_sd_error.count, 27);
+        assert!((a.point_sd_error.max - want.max).abs() < 1e-9);
+        assert!((a.point_sd_error.mean - want.mean).abs() < 1e-9);
+        let image_errors: Vec<f64> = (1..4)
+            .flat_map(|im| {
+                let (qa, qe) = (approx.images[im].unwrap(), exact.images[im].unwrap());
+                (0..6).map(move |k| 1.0 - (qa[k][k] / qe[k][k]).sqrt())
+            })
+            .collect();
+        let want = ErrorSummary::of(&image_errors);
+        assert_eq!(a.image_sd_error.count, 18);
+        assert!((a.image_sd_error.max - want.max).abs() < 1e-9);
+        // No sample: the bounds still hold, nothing is measured.
+        let unmeasured = model.approximate_cofactors(&weights, 0).unwrap();
+        let u = unmeasured.approximation.unwrap();
+        assert!(u.groups.is_empty() && u.redundancy_error.mean.is_nan());
+        assert_eq!(unmeasured.redundancy, approx.redundancy);
+    }
+
+    #[test]
+    fn the_local_approximation_bounds_the_exact_cofactors() {
+        check_approximation(&[], false);
+    }
+
+    #[test]
+    fn the_local_approximation_with_free_camera_parameters() {
+        check_approximation(&[0, 3, 4, 6], false);
+        check_approximation(&[0, 3, 4, 6], true);
+    }
+
+    #[test]
+    fn a_sample_is_deterministic_and_distinct() {
+        let a = super::super::approximate::sample_indices(1000, 256);
+        assert_eq!(a, super::super::approximate::sample_indices(1000, 256));
+        assert_eq!(a.len(), 256);
+        assert!(a.windows(2).all(|w| w[0] < w[1]) && a[255] < 1000);
+        assert_eq!(
+            super::super::approximate::sample_indices(5, 256),
+            vec![0, 1, 2, 3, 4]
+        );
     }
 
     #[test]
