@@ -3,6 +3,7 @@
 //! and shear (B1, B2), and Ebner's 12 parameters. docs/calibration.md gives the formulas.
 
 use super::frame::{FrameCamera, Projection};
+use super::rotation::OpkRotation;
 
 /// Number of camera parameters.
 pub const PARAMETERS: usize = 22;
@@ -179,7 +180,17 @@ impl Calibration {
 
     /// Image coordinates with the Jacobians with respect to orientation, point and camera.
     pub fn project_with_jacobians(&self, eo: &[f64; 6], point: &[f64; 3]) -> CalibratedProjection {
-        let mut p = self.frame().project_with_jacobians(eo, point);
+        self.project_rotated_with_jacobians(&OpkRotation::new(eo[3], eo[4], eo[5]), eo, point)
+    }
+
+    /// Image coordinates and Jacobians, the rotation of `eo` prepared as `rot`.
+    pub fn project_rotated_with_jacobians(
+        &self,
+        rot: &OpkRotation,
+        eo: &[f64; 6],
+        point: &[f64; 3],
+    ) -> CalibratedProjection {
+        let mut p = self.frame().project_rotated_with_jacobians(rot, eo, point);
         let c = self.values[0];
         let (xb, yb) = (p.xy[0] - self.values[1], p.xy[1] - self.values[2]);
         let (dxy, d, mut d_camera) = self.distortion(xb, yb);

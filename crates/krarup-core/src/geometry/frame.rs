@@ -1,6 +1,6 @@
 //! The frame camera and the collinearity equations (FORMAT.md, conventions).
 
-use super::rotation::{opk_matrix_derivatives, Mat3};
+use super::rotation::{Mat3, OpkRotation};
 
 /// A frame camera: principal distance and principal point, in image units.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -38,15 +38,34 @@ impl FrameCamera {
     /// Image coordinates of `point` seen from exterior orientation
     /// `eo = [X0, Y0, Z0, omega, phi, kappa]` (angles in radians).
     pub fn project(&self, eo: &[f64; 6], point: &[f64; 3]) -> [f64; 2] {
-        self.project_with_jacobians(eo, point).xy
+        self.project_rotated(&OpkRotation::new(eo[3], eo[4], eo[5]), eo, point)
+    }
+
+    /// Image coordinates of `point`, the rotation of `eo` prepared as `rot`.
+    pub fn project_rotated(&self, rot: &OpkRotation, eo: &[f64; 6], point: &[f64; 3]) -> [f64; 2] {
+        let d = [point[0] - eo[0], point[1] - eo[1], point[2] - eo[2]];
+        let q = transpose_times(&rot.r, &d);
+        let c = self.principal_distance;
+        let inv = 1.0 / q[2];
+        [self.x0 - c * q[0] * inv, self.y0 - c * q[1] * inv]
     }
 
     /// Image coordinates and their analytic Jacobians.
     pub fn project_with_jacobians(&self, eo: &[f64; 6], point: &[f64; 3]) -> Projection {
-        let (r, dr) = opk_matrix_derivatives(eo[3], eo[4], eo[5]);
+        self.project_rotated_with_jacobians(&OpkRotation::new(eo[3], eo[4], eo[5]), eo, point)
+    }
+
+    /// Image coordinates and their analytic Jacobians, the rotation of `eo` prepared as `rot`.
+    pub fn project_rotated_with_jacobians(
+        &self,
+        rot: &OpkRotation,
+        eo: &[f64; 6],
+        point: &[f64; 3],
+    ) -> Projection {
+        let (r, dr) = (&rot.r, &rot.d);
         let d = [point[0] - eo[0], point[1] - eo[1], point[2] - eo[2]];
         // Camera-frame coordinates: q = R^T d; x = x0 - c q1/q3, y = y0 - c q2/q3.
-        let q = transpose_times(&r, &d);
+        let q = transpose_times(r, &d);
         let c = self.principal_distance;
         let inv = 1.0 / q[2];
         let xy = [self.x0 - c * q[0] * inv, self.y0 - c * q[1] * inv];

@@ -18,5 +18,5 @@ pub use colmap::{
 pub use frame::{FrameCamera, Projection};
 pub use rotation::{
     angle_axis_matrix, opk_matrix, opk_matrix_derivatives, rotate_angle_axis_with_jacobian,
-    AngleAxisRotation, Mat3,
+    AngleAxisRotation, Mat3, OpkRotation,
 };

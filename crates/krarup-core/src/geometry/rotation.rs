@@ -42,6 +42,24 @@ pub fn opk_matrix_derivatives(omega: f64, phi: f64, kappa: f64) -> (Mat3, [Mat3;
     (r, [d_omega, d_phi, d_kappa])
 }
 
+/// An omega-phi-kappa rotation prepared once for all the points an image sees: R and its
+/// derivatives with respect to omega, phi and kappa.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OpkRotation {
+    /// The rotation matrix R (image to object).
+    pub r: Mat3,
+    /// dR/d(omega), dR/d(phi), dR/d(kappa).
+    pub d: [Mat3; 3],
+}
+
+impl OpkRotation {
+    /// Prepare the rotation of angles `omega`, `phi`, `kappa` (radians).
+    pub fn new(omega: f64, phi: f64, kappa: f64) -> Self {
+        let (r, d) = opk_matrix_derivatives(omega, phi, kappa);
+        OpkRotation { r, d }
+    }
+}
+
 // Angle-axis rotations (BAL, COLMAP poses).
 
 fn skew(v: &[f64; 3]) -> Mat3 {

@@ -5,7 +5,7 @@ use super::schur::{
     CentreObservation, Observation, PointControl, Projector, SchurModel, SchurProblem,
     SharedJacobian, SharedLayout, SharedPrior, StepRule,
 };
-use crate::geometry::{Calibration, PARAMETER_NAMES};
+use crate::geometry::{Calibration, OpkRotation, PARAMETER_NAMES};
 use crate::problem::{Block, BlockError};
 use crate::robust::{DatumChoice, Options};
 
@@ -36,29 +36,41 @@ impl FrameProjector {
 }
 
 impl Projector<6> for FrameProjector {
-    type Frame = ();
-    fn frame(&self, _: usize, _: &[f64; 6]) {}
-    fn project_in(&self, _: &(), image: usize, params: &[f64; 6], point: &[f64; 3]) -> [f64; 2] {
+    type Frame = OpkRotation;
+    fn frame(&self, _: usize, params: &[f64; 6]) -> OpkRotation {
+        OpkRotation::new(params[3], params[4], params[5])
+    }
+    fn project_in(
+        &self,
+        rot: &OpkRotation,
+        image: usize,
+        params: &[f64; 6],
+        point: &[f64; 3],
+    ) -> [f64; 2] {
         let cal = self.calibration(image);
         if self.plain[self.camera_of[image]] {
-            cal.frame().project(params, point)
+            cal.frame().project_rotated(rot, params, point)
         } else {
-            cal.project(params, point)
+            cal.project_rotated_with_jacobians(rot, params, point)
+                .projection
+                .xy
         }
     }
 
     fn project_in_with_jacobians(
         &self,
-        _: &(),
+        rot: &OpkRotation,
         image: usize,
         params: &[f64; 6],
         point: &[f64; 3],
     ) -> ([f64; 2], [[f64; 6]; 2], [[f64; 3]; 2]) {
         let cal = self.calibration(image);
         let p = if self.plain[self.camera_of[image]] {
-            cal.frame().project_with_jacobians(params, point)
+            cal.frame()
+                .project_rotated_with_jacobians(rot, params, point)
         } else {
-            cal.project_with_jacobians(params, point).projection
+            cal.project_rotated_with_jacobians(rot, params, point)
+                .projection
         };
         (p.xy, p.d_orientation, p.d_point)
     }
