@@ -39,10 +39,10 @@ def write_bal(path, cams, pts, obs):
     path.write_text("\n".join(lines) + "\n")
 
 
-def synthetic(tmp_path, seed=0, noise=0.5, outliers=()):
+def synthetic(tmp_path, seed=0, noise=0.5, outliers=(), points=150):
     """A ring of 8 cameras looking at a cloud of points, BAL conventions (camera looks down -z)."""
     rng = np.random.default_rng(seed)
-    cams, pts, obs = [], rng.uniform(-1, 1, (150, 3)), []
+    cams, pts, obs = [], rng.uniform(-1, 1, (points, 3)), []
     for i in range(8):
         a = 2 * math.pi * i / 8 * 0.25
         # rotation about y by a, camera 6 units away on its +z axis
@@ -120,3 +120,13 @@ def test_runs_are_identical(tmp_path):
         assert other.cost == runs[0].cost
         assert np.array_equal(other.p, runs[0].p)
         assert np.array_equal(other.points["xyz"], runs[0].points["xyz"])
+
+
+def test_results_do_not_depend_on_the_thread_count(tmp_path):
+    # 1,000 points seen by all 8 cameras: 36,000 pairs of observations, so the Schur
+    # complement is summed in several chunks of points.
+    path, _ = synthetic(tmp_path, seed=3, outliers=[(17, 30.0), (4000, -25.0)], points=1000)
+    one, two = (krarup.adjust(path, method="danish", threads=t) for t in (1, 2))
+    assert one.cost == two.cost
+    assert np.array_equal(one.p, two.p)
+    assert np.array_equal(one.points["xyz"], two.points["xyz"])
