@@ -248,24 +248,7 @@ impl ReducedSolver {
             }
             return Ok(out);
         }
-        let built;
-        let (symbolic, llt_symbolic, source) = match &self.factor {
-            Factor::Sparse {
-                symbolic,
-                llt_symbolic,
-                source,
-                ..
-            } => (symbolic, llt_symbolic, source),
-            _ => {
-                built =
-                    sparse_structure(pattern).map_err(|_| NotPositiveDefinite { index: None })?;
-                (&built.0, &built.1, &built.2)
-            }
-        };
-        let values: Vec<f64> = source.iter().map(|&k| blocks[k]).collect();
-        let mat = SparseColMatRef::new(symbolic.as_ref(), &values);
-        let llt = SparseLlt::try_new_with_symbolic(llt_symbolic.clone(), mat, Side::Upper)
-            .map_err(sparse_error)?;
+        let llt = self.sparse_factor(blocks)?;
         const COLUMNS: usize = 16;
         let chunks: Vec<(usize, Vec<f64>)> = (0..pattern.n)
             .step_by(COLUMNS)
@@ -366,6 +349,13 @@ impl ReducedSolver {
                 .map_err(dense_error)?;
             return Ok(forms(&|x| llt.solve_in_place(x)));
         }
+        let llt = self.sparse_factor(blocks)?;
+        Ok(forms(&|x| llt.solve_in_place(x)))
+    }
+
+    /// The sparse Cholesky factor of S, with the symbolic analysis of the sparse solver when
+    /// it has one (the dense and iterative solvers analyse the pattern here).
+    fn sparse_factor(&self, blocks: &[f64]) -> Result<SparseLlt<usize, f64>, NotPositiveDefinite> {
         let built;
         let (symbolic, llt_symbolic, source) = match &self.factor {
             Factor::Sparse {
@@ -375,16 +365,15 @@ impl ReducedSolver {
                 ..
             } => (symbolic, llt_symbolic, source),
             _ => {
-                built =
-                    sparse_structure(pattern).map_err(|_| NotPositiveDefinite { index: None })?;
+                built = sparse_structure(&self.pattern)
+                    .map_err(|_| NotPositiveDefinite { index: None })?;
                 (&built.0, &built.1, &built.2)
             }
         };
         let values: Vec<f64> = source.iter().map(|&k| blocks[k]).collect();
         let mat = SparseColMatRef::new(symbolic.as_ref(), &values);
-        let llt = SparseLlt::try_new_with_symbolic(llt_symbolic.clone(), mat, Side::Upper)
-            .map_err(sparse_error)?;
-        Ok(forms(&|x| llt.solve_in_place(x)))
+        SparseLlt::try_new_with_symbolic(llt_symbolic.clone(), mat, Side::Upper)
+            .map_err(sparse_error)
     }
 
     /// The inverse of the diagonal block of image `j` (row-major b x b), or `None` when that
