@@ -59,9 +59,7 @@ def test_every_method_finds_the_planted_errors(block, method):
         assert 1 <= n_ls <= 3 and phases == ["least_squares"] * n_ls + [method] * (
             len(phases) - n_ls
         )
-    if method != "danish_redundancy":
-        # danish_redundancy over-rejects on bundle blocks: docs/evaluation.md
-        assert not false_flags(result, truth), sorted(false_flags(result, truth))
+    assert not false_flags(result, truth), sorted(false_flags(result, truth))
 
 
 @pytest.mark.parametrize("method", ESTIMATORS)
@@ -110,8 +108,10 @@ def test_danish_redundancy_runs_the_danish_phases(block):
     assert set(phases) == {"least_squares", "drastic", "soft"}
     assert phases.index("drastic") < phases.index("soft")
     literal = krarup.adjust(block)
-    # standardized by sqrt(rbar) <= 1: larger u than the literal method's for the same r
-    assert np.median(result.u / result.r) > np.median(literal.u / literal.r)
+    # u is not the literal sqrt(ap) r / sigma0: the groups' redundancies differ in a bundle block
+    ratio = result.u / result.r
+    assert np.nanstd(ratio[result.p > 0.5]) > 0.05 * np.nanmedian(ratio)
+    assert not np.allclose(result.u, literal.u)
 
 
 def test_clean_block_is_left_alone(clean_block):
@@ -204,11 +204,23 @@ def test_literal_danish_rejects_a_good_control_height(tmp_path):
     assert GOOD_HEIGHT not in flagged(krarup.adjust(folder, method="snooping"))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 5's expectation does not hold: danish_redundancy "
-    "rejects this good control height too (and one more); docs/evaluation.md",
-)
 def test_danish_redundancy_keeps_the_good_control_height(tmp_path):
+    """The block the literal method rejects the good height in: the variant flags nothing."""
     folder = _clean_high_overlap(tmp_path / "b")
-    assert GOOD_HEIGHT not in flagged(krarup.adjust(folder, method="danish_redundancy"))
+    result = krarup.adjust(folder, method="danish_redundancy")
+    assert result.status == "converged"
+    assert not result.gross_errors, result.gross_errors
+
+
+def test_danish_redundancy_keeps_the_height_and_finds_the_planted_errors(tmp_path):
+    """The same geometry and seed with planted errors: every planted error on a point of three
+    or more rays, and on control, is flagged, and the good height stays."""
+    folder = tmp_path / "dirty"
+    truth = simulate(folder, seed=12, forward_overlap=0.8, side_overlap=0.6)
+    result = krarup.adjust(folder, method="danish_redundancy")
+    assert result.status == "converged"
+    assert planted_many_rays(truth) <= flagged(result)
+    assert GOOD_HEIGHT not in flagged(result)
+    assert not false_flags(result, truth), sorted(false_flags(result, truth))
+    # the literal method finds the errors too, but rejects the good height here as well
+    assert GOOD_HEIGHT in flagged(krarup.adjust(folder))

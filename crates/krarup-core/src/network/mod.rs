@@ -565,6 +565,10 @@ impl<R: Residuals> Model for NetworkModel<R> {
         vec![true; self.free.len()]
     }
 
+    fn redundancy_per_component(&mut self, weights: &[f64]) -> Option<Vec<f64>> {
+        self.component_redundancy(weights).ok()
+    }
+
     fn redundancy_numbers(&mut self, weights: &[f64]) -> Option<Vec<f64>> {
         let comps = self.component_redundancy(weights).ok()?;
         let mut out = vec![0.0; self.groups.len()];

@@ -318,8 +318,11 @@ pub struct Options {
     pub l1_floor: f64,
     /// Huber, Cauchy, L1: final |u| above this value is a gross error.
     pub flag_u_above: f64,
-    /// Lower bound of a group's mean redundancy number (danish_redundancy, snooping).
+    /// Lower bound of a group's mean redundancy number (snooping's w-test).
     pub redundancy_floor: f64,
+    /// danish_redundancy: a component is tested against the others while its redundancy at
+    /// full weight keeps at least this share of its least-squares value.
+    pub testable_share: f64,
     /// Snooping: critical value of the w-test (alpha0 = 0.1 %, two-sided).
     pub snooping_critical: f64,
     /// Snooping: most rounds (one group removed per round).
@@ -387,6 +390,7 @@ impl Default for Options {
             l1_floor: 0.01,
             flag_u_above: 3.29,
             redundancy_floor: 0.1,
+            testable_share: 0.1,
             snooping_critical: 3.29,
             snooping_max_rounds: 100,
             linear_solver: LinearSolver::Auto,
@@ -433,7 +437,7 @@ fn parse_bool(name: &str, value: &str) -> Result<bool, String> {
 
 impl Options {
     /// The names of all options, as accepted by [`Options::set`].
-    pub const NAMES: [&'static str; 46] = [
+    pub const NAMES: [&'static str; 47] = [
         "method",
         "ls_iterations",
         "ls_max_iterations",
@@ -468,6 +472,7 @@ impl Options {
         "l1_floor",
         "flag_u_above",
         "redundancy_floor",
+        "testable_share",
         "snooping_critical",
         "snooping_max_rounds",
         "linear_solver",
@@ -521,6 +526,7 @@ impl Options {
             "l1_floor" => self.l1_floor = parse_number(name, v)?,
             "flag_u_above" => self.flag_u_above = parse_number(name, v)?,
             "redundancy_floor" => self.redundancy_floor = parse_number(name, v)?,
+            "testable_share" => self.testable_share = parse_number(name, v)?,
             "snooping_critical" => self.snooping_critical = parse_number(name, v)?,
             "snooping_max_rounds" => self.snooping_max_rounds = parse_count(name, v)?,
             "linear_solver" => self.linear_solver = v.trim().parse()?,
@@ -610,6 +616,12 @@ impl Options {
             return Err(format!(
                 "option 'redundancy_floor' must lie in (0, 1], got {}",
                 self.redundancy_floor
+            ));
+        }
+        if !(self.testable_share > 0.0 && self.testable_share <= 1.0) {
+            return Err(format!(
+                "option 'testable_share' must lie in (0, 1], got {}",
+                self.testable_share
             ));
         }
         if self.snooping_max_rounds == 0 {

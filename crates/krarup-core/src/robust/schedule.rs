@@ -101,6 +101,23 @@ pub trait Model {
         let _ = weights;
         None
     }
+    /// The diagonal of Q_vv P per component, in the order of the residuals. By default each
+    /// group's redundancy number spread evenly over its components (exact for one-component
+    /// groups).
+    fn redundancy_per_component(&mut self, weights: &[f64]) -> Option<Vec<f64>> {
+        let numbers = self.redundancy_numbers(weights)?;
+        let groups = self.groups();
+        if numbers.len() != groups.len() {
+            return None;
+        }
+        Some(
+            groups
+                .iter()
+                .zip(&numbers)
+                .flat_map(|(g, &r)| std::iter::repeat_n(r / g.components as f64, g.components))
+                .collect(),
+        )
+    }
 }
 
 /// A phase of the schedule.
@@ -314,15 +331,15 @@ impl Groups<'_> {
         (sigma0, redundancy)
     }
 
-    /// Standardized residuals u = m sqrt(ap) r / (sigma0 sqrt(rbar)) and their weights
-    /// (rbar = 1 without mean redundancy numbers).
+    /// Standardized residuals u = m sqrt(ap) r / (sigma0 d) and their weights, d a group's
+    /// redundancy scale (danish_redundancy) or 1.
     fn danish_weights(
         &self,
         r: &[f64],
         sigma0: f64,
         f: &WeightFunction,
         multiplier: Option<&Options>,
-        rbar: Option<&[f64]>,
+        redundancy_scale: Option<&[f64]>,
     ) -> (Vec<f64>, Vec<f64>) {
         let mut u = Vec::with_capacity(r.len());
         let mut p = Vec::with_capacity(r.len());
@@ -335,7 +352,7 @@ impl Groups<'_> {
                 },
                 _ => 1.0,
             };
-            let scale = rbar.map_or(1.0, |rb| rb[g].sqrt());
+            let scale = redundancy_scale.map_or(1.0, |d| d[g]);
             let ug = m * info.ap.sqrt() * r[g] / (sigma0 * scale);
             u.push(ug);
             p.push(f.weight(ug));
@@ -379,6 +396,56 @@ fn sigma0_weights(e: &Estimator, u: &[f64], p: &[f64], opts: &Options) -> Vec<f6
         .collect()
 }
 
+/// Redundancy below which a component counts as having none: its residual is rounding noise.
+const NO_REDUNDANCY: f64 = 1e-6;
+
+/// One component's scale for danish_redundancy: its residual v over d is the residual
+/// standardized by its own redundancy as it would be had the group its a priori weight, every
+/// other group keeping its current weight (docs/method.md). From the redundancy `r` at the
+/// weight factor `w` (normal-equation weight over ap) that produced v: full weight gives the
+/// residual v r0 / r with r0 = r w / (r w + 1 - r), so d^2 = r^2 / r0 = r^2 + r (1 - r) / w,
+/// a value that does not depend on w: the component's own weight cannot push its u up or
+/// down. `None` when r0 is below `share` times `r_ls`, its least-squares redundancy (the others
+/// that fixed it have lost their weight, as when both rays of a two-ray point are reduced), or
+/// below `NO_REDUNDANCY`.
+fn full_weight_scale(r: f64, r_ls: f64, w: f64, share: f64) -> Option<f64> {
+    let r = r.clamp(0.0, 1.0);
+    let d2 = r * r + r * (1.0 - r) / w;
+    let r0 = if d2 > 0.0 { r * r / d2 } else { 0.0 };
+    (r0 >= NO_REDUNDANCY && r0 >= share * r_ls).then(|| d2.sqrt())
+}
+
+/// The scale d of one group for danish_redundancy, u = sqrt(ap) r_g / (sigma0 d), with r_g the
+/// root mean square of the residual components `v`; `red` are their redundancy numbers at the
+/// weight factor `w`, `red_ls` at least squares. u is the root mean square of the testable
+/// components' standardized residuals; without any, of all components standardized by their
+/// current redundancy (the formula at the current weights), which keeps a group whose
+/// checks have gone as reduced as its residual says.
+fn group_scale(v: &[f64], red: &[f64], red_ls: &[f64], w: f64, share: f64) -> f64 {
+    let mut tested = (0.0, 0usize);
+    for ((&vc, &rc), &rl) in v.iter().zip(red).zip(red_ls) {
+        if let Some(d) = full_weight_scale(rc, rl, w, share) {
+            tested = (tested.0 + (vc / d).powi(2), tested.1 + 1);
+        }
+    }
+    let n = v.len().max(1) as f64;
+    let standardized = if tested.1 > 0 {
+        tested.0 / tested.1 as f64
+    } else {
+        let current = v.iter().zip(red);
+        current
+            .map(|(&vc, &rc)| vc * vc / rc.clamp(NO_REDUNDANCY, 1.0))
+            .sum::<f64>()
+            / n
+    };
+    let r2 = v.iter().map(|x| x * x).sum::<f64>() / n;
+    if standardized > 0.0 && r2 > 0.0 {
+        (r2 / standardized).sqrt()
+    } else {
+        1.0
+    }
+}
+
 /// sigma0 bounded below by `sigma0_floor` times sigma_ref.
 fn floored(sigma0: f64, opts: &Options, sigma_ref: f64) -> f64 {
     sigma0.max(opts.sigma0_floor * sigma_ref)
@@ -396,8 +463,10 @@ struct Runner<'m, M: Model> {
     free: usize,
     /// Normal-equation weights of the last iteration (those the current residuals belong to).
     last_weights: Vec<f64>,
-    /// danish_redundancy: mean redundancy numbers at the final weights.
-    final_rbar: Option<Vec<f64>>,
+    /// danish_redundancy: the final u and p (SPEC.md section 7).
+    final_weights: Option<(Vec<f64>, Vec<f64>)>,
+    /// danish_redundancy: the redundancy per component at least squares.
+    ls_redundancy: Option<Vec<f64>>,
     /// snooping: the final w-test statistics.
     final_w: Option<Vec<f64>>,
     /// snooping: removed groups.
@@ -514,9 +583,9 @@ impl<M: Model> Runner<'_, M> {
         Ok(false)
     }
 
-    /// Mean redundancy number of each group (sum over its components / components) at the
-    /// last iteration's weights, bounded below by `redundancy_floor` and above by one.
-    fn mean_redundancy(&mut self) -> Result<Vec<f64>, ModelFailure> {
+    /// Redundancy numbers of each group (the sum over its components) at the last iteration's
+    /// weights, those the current residuals belong to.
+    fn redundancy_numbers(&mut self) -> Result<Vec<f64>, ModelFailure> {
         let weights = self.last_weights.clone();
         let unsupported = |message: String| ModelFailure {
             kind: Status::Unsupported,
@@ -535,6 +604,13 @@ impl<M: Model> Runner<'_, M> {
                 self.groups.len()
             )));
         }
+        Ok(numbers)
+    }
+
+    /// Mean redundancy number of each group (sum over its components / components) at the
+    /// last iteration's weights, bounded below by `redundancy_floor` and above by one.
+    fn mean_redundancy(&mut self) -> Result<Vec<f64>, ModelFailure> {
+        let numbers = self.redundancy_numbers()?;
         let floor = self.opts.redundancy_floor;
         Ok(self
             .groups
@@ -544,13 +620,67 @@ impl<M: Model> Runner<'_, M> {
             .collect())
     }
 
-    /// Mean redundancy numbers when the method standardizes by them.
-    fn rbar_if_needed(&mut self) -> Result<Option<Vec<f64>>, ModelFailure> {
-        if self.opts.method == Method::DanishRedundancy {
-            self.mean_redundancy().map(Some)
-        } else {
-            Ok(None)
+    /// danish_redundancy: the scale d of each group, u = sqrt(ap) r / (sigma0 d), at the
+    /// weights that produced the current residuals (`group_scale`), over the square root of the
+    /// block's mean redundancy at least squares.
+    fn redundancy_scale_if_needed(&mut self) -> Result<Option<Vec<f64>>, ModelFailure> {
+        if self.opts.method != Method::DanishRedundancy {
+            return Ok(None);
         }
+        let weights = self.last_weights.clone();
+        let per_component = self
+            .model
+            .redundancy_per_component(&weights)
+            .filter(|c| c.len() == self.v.len())
+            .ok_or_else(|| ModelFailure {
+                kind: Status::Unsupported,
+                message: format!(
+                    "the method {} needs redundancy numbers, which this model could not compute (not implemented, or a singular system)",
+                    self.opts.method
+                ),
+            })?;
+        // The first call comes after the least-squares phase, at full weights.
+        let at_ls = self
+            .ls_redundancy
+            .get_or_insert_with(|| per_component.clone());
+        let share = self.opts.testable_share;
+        // The Danish constants were fitted to literal residuals, which in a block of uniform
+        // redundancy rbar are sqrt(rbar) times the standardized ones: scaled by sqrt(rbar), u is
+        // the literal u there and departs from it only where a group's redundancy does.
+        let rbar = at_ls.iter().sum::<f64>() / at_ls.len().max(1) as f64;
+        let calibrate = rbar.sqrt();
+        let scales = self
+            .groups
+            .iter()
+            .enumerate()
+            .map(|(g, info)| {
+                let (a, b) = (self.offsets[g], self.offsets[g + 1]);
+                let w = weights[g] / info.ap;
+                let v = &self.v[a..b];
+                group_scale(v, &per_component[a..b], &at_ls[a..b], w, share) / calibrate
+            })
+            .collect();
+        Ok(Some(scales))
+    }
+
+    /// u and the Danish weights of `f` from the current residuals, with the residual multiplier
+    /// of SPEC.md section 3 when `multiplier`.
+    fn danish_weights(
+        &mut self,
+        f: &WeightFunction,
+        multiplier: bool,
+    ) -> Result<(Vec<f64>, Vec<f64>), ModelFailure> {
+        let r = self.groups().r(&self.v);
+        let d = self.redundancy_scale_if_needed()?;
+        let opts = self.opts.clone();
+        let (u, p) = self.groups().danish_weights(
+            &r,
+            self.scale(),
+            f,
+            multiplier.then_some(&opts),
+            d.as_deref(),
+        );
+        Ok((u, p))
     }
 
     fn danish(&mut self, observer: &mut dyn FnMut(&TraceEntry)) -> Result<bool, ModelFailure> {
@@ -560,15 +690,7 @@ impl<M: Model> Runner<'_, M> {
         let mut planned = self.opts.drastic_iterations;
         let mut i = 1;
         while i <= planned {
-            let r = self.groups().r(&self.v);
-            let rbar = self.rbar_if_needed()?;
-            let (_, p) = self.groups().danish_weights(
-                &r,
-                self.scale(),
-                &drastic,
-                Some(&self.opts.clone()),
-                rbar.as_deref(),
-            );
+            let (_, p) = self.danish_weights(&drastic, true)?;
             self.iterate(Phase::Drastic, i, &p, observer)?;
             if i == self.opts.drastic_iterations
                 && self.sigma0 < (1.0 - self.opts.drastic_extra_decrease) * entering
@@ -580,17 +702,15 @@ impl<M: Model> Runner<'_, M> {
         let soft = self.opts.soft();
         let mut converged = false;
         for i in 1..=self.opts.soft_max_iterations {
-            let r = self.groups().r(&self.v);
-            let rbar = self.rbar_if_needed()?;
-            let (_, p) =
-                self.groups()
-                    .danish_weights(&r, self.scale(), &soft, None, rbar.as_deref());
+            let (_, p) = self.danish_weights(&soft, false)?;
             if let Iteration::Converged = self.iterate(Phase::Soft, i, &p, observer)? {
                 converged = true;
                 break;
             }
         }
-        self.final_rbar = self.rbar_if_needed()?;
+        if self.opts.method == Method::DanishRedundancy {
+            self.final_weights = Some(self.danish_weights(&soft, false)?);
+        }
         Ok(converged)
     }
 
@@ -710,7 +830,8 @@ pub fn run_schedule<M: Model>(
         tolerance,
         free,
         last_weights: Vec::new(),
-        final_rbar: None,
+        final_weights: None,
+        ls_redundancy: None,
         final_w: None,
         removed: Vec::new(),
         sigma_ref: 0.0,
@@ -750,7 +871,7 @@ fn finish<M: Model>(runner: Runner<'_, M>, outcome: Result<bool, ModelFailure>) 
     let scale = floored(runner.sigma0, opts, sigma_ref);
     let failed = !status.ran()
         || !runner.sigma0.is_finite()
-        || (opts.method == Method::DanishRedundancy && runner.final_rbar.is_none())
+        || (opts.method == Method::DanishRedundancy && runner.final_weights.is_none())
         || (opts.method == Method::Snooping && runner.final_w.is_none());
     let no_final_weights = || {
         let p = vec![1.0; n];
@@ -773,8 +894,10 @@ fn finish<M: Model>(runner: Runner<'_, M>, outcome: Result<bool, ModelFailure>) 
         }
         (Method::Danish | Method::DanishRedundancy, _) => {
             // SPEC.md section 7: final weights from the final residuals with the soft function.
-            let rbar = runner.final_rbar.as_deref();
-            let (u, p) = g.danish_weights(&r, scale, &opts.soft(), None, rbar);
+            let (u, p) = match &runner.final_weights {
+                Some(up) => up.clone(),
+                None => g.danish_weights(&r, scale, &opts.soft(), None, None),
+            };
             let gross: Vec<bool> = p.iter().map(|&x| x < opts.flag_below).collect();
             let (s, red) = g.sigma0(&runner.v, &p, opts, opts.sigma0_weighted, runner.free);
             (u, p, gross, s, red)
@@ -1231,20 +1354,160 @@ mod tests {
     }
 
     #[test]
-    fn danish_redundancy_standardizes_by_the_mean_redundancy() {
-        // A blunder on the leverage point hides in its small residual: literal u is small.
+    fn full_weight_scale_makes_u_independent_of_the_groups_own_weight() {
+        // The leverage point (index 30) at weight factors from 1 down to the normal-equation
+        // floor, the others at a fixed uneven pattern: sqrt(ap) v / d must stay the
+        // standardized residual v / sqrt(rbar) that full weight gives.
+        let others: Vec<f64> = (0..30).map(|i| [1.0, 0.4, 0.05][i % 3]).collect();
+        let at = |w30: f64| {
+            let mut m = line(&[(30, 12.0)]);
+            let mut weights = others.clone();
+            weights.push(w30);
+            let mut v = vec![0.0; 31];
+            m.residuals(&mut v);
+            m.step(&weights, &weights, &mut v).unwrap();
+            let rbar = m.redundancy_numbers(&weights).unwrap()[30];
+            (v[30], rbar)
+        };
+        let (v1, r1) = at(1.0);
+        let expect = v1 / r1.sqrt();
+        assert!(expect.abs() > 1.0, "the blunder shows: {expect}");
+        for w in [1.0, 0.3, 1e-3, 1e-6, 1e-10] {
+            let (v, rbar) = at(w);
+            let u = v / full_weight_scale(rbar, r1, w, 1e-6).unwrap();
+            assert!(
+                (u - expect).abs() < 1e-5 * expect.abs(),
+                "w {w}: {u} vs {expect}"
+            );
+            // the literal standardization by the current rbar drifts with the weight
+            if w < 1e-2 {
+                assert!(
+                    (v / rbar.sqrt() - expect).abs() > 0.1 * expect.abs(),
+                    "w {w}"
+                );
+            }
+        }
+        // no redundancy, or a reduced group whose redundancy did not grow with its weight's
+        // fall (the others lost their weight too): not testable
+        assert_eq!(full_weight_scale(0.0, 0.5, 1.0, 0.1), None);
+        assert_eq!(full_weight_scale(0.5, 0.5, 1e-10, 0.1), None);
+        assert!(full_weight_scale(1.0 - 1e-10, 0.5, 1e-10, 0.1).is_some());
+        // weak but present redundancy stays testable at its least-squares level
+        assert!(full_weight_scale(0.008, 0.008, 1.0, 0.1).is_some());
+        assert_eq!(full_weight_scale(0.0004, 0.008, 1.0, 0.1), None);
+    }
+
+    #[test]
+    fn group_scale_uses_the_testable_components() {
+        let share = 0.1;
+        // at full weight, both components testable: u^2 = mean of v^2 / r
+        let ls = [0.25, 0.5];
+        let d = group_scale(&[0.3, 0.4], &[0.25, 0.5], &ls, 1.0, share);
+        let r2: f64 = (0.09 + 0.16) / 2.0;
+        let expect = (0.09 / 0.25 + 0.16 / 0.5) / 2.0;
+        assert!((d - (r2 / expect).sqrt()).abs() < 1e-14);
+        // the along-base component of a two-ray point has no redundancy: only the other counts
+        let d = group_scale(&[1e-9, 0.4], &[0.0, 0.5], &[0.0, 0.5], 1.0, share);
+        let u2 = (1e-18 + 0.16) / 2.0 / (d * d);
+        assert!((u2 - 0.16 / 0.5).abs() < 1e-9, "{u2}");
+        // nothing testable: the current redundancy standardizes
+        let d = group_scale(&[0.2, 0.1], &[0.5, 0.25], &ls, 1e-10, share);
+        let u2 = (0.04 + 0.01) / 2.0 / (d * d);
+        assert!(
+            (u2 - (0.04 / 0.5 + 0.01 / 0.25) / 2.0).abs() < 1e-12,
+            "{u2}"
+        );
+        assert_eq!(group_scale(&[0.0, 0.0], &[0.5, 0.5], &ls, 1.0, share), 1.0);
+    }
+
+    /// The mean with redundancy numbers: r_i = 1 - w_i / sum(w).
+    struct MeanWithRedundancy(Mean);
+
+    impl Model for MeanWithRedundancy {
+        fn groups(&self) -> &[GroupInfo] {
+            self.0.groups()
+        }
+        fn sigma_ref(&self) -> f64 {
+            self.0.sigma_ref()
+        }
+        fn free_unknowns(&self) -> usize {
+            self.0.free_unknowns()
+        }
+        fn length_scale(&self) -> f64 {
+            self.0.length_scale()
+        }
+        fn residuals(&self, out: &mut [f64]) {
+            self.0.residuals(out)
+        }
+        fn step(
+            &mut self,
+            weights: &[f64],
+            p: &[f64],
+            residuals: &mut [f64],
+        ) -> Result<StepReport, ModelFailure> {
+            self.0.step(weights, p, residuals)
+        }
+        fn resolved(&self, p: &[f64]) -> Vec<bool> {
+            self.0.resolved(p)
+        }
+        fn redundancy_numbers(&mut self, weights: &[f64]) -> Option<Vec<f64>> {
+            let total: f64 = weights.iter().sum();
+            Some(weights.iter().map(|w| 1.0 - w / total).collect())
+        }
+    }
+
+    #[test]
+    fn danish_redundancy_is_the_literal_method_at_uniform_redundancy() {
+        // At least squares every measurement of the mean has the redundancy (n - 1) / n: the
+        // block's mean. Scaled by it, the full-weight standardization gives the literal u as
+        // long as the weights stay uniform; only the reduced blunder's u differs (its own
+        // weight no longer moves it), and both methods flag it alone.
+        let literal = run_schedule(&mut Mean::new(sample()), &Options::default(), &mut |_| {});
+        let opts = with_method(Method::DanishRedundancy);
+        let variant = run_schedule(
+            &mut MeanWithRedundancy(Mean::new(sample())),
+            &opts,
+            &mut |_| {},
+        );
+        assert_eq!(variant.status, Status::Converged, "{:?}", variant.message);
+        assert_eq!(flagged(&variant), vec![7]);
+        assert_eq!(flagged(&literal), vec![7]);
+        assert_eq!(variant.trace.len(), literal.trace.len());
+        // the first drastic weights come from least-squares residuals: the same for both
+        let first = |a: &Adjustment| {
+            let i = a
+                .trace
+                .iter()
+                .position(|t| t.phase == Phase::Drastic)
+                .unwrap();
+            a.trace[i].sigma0
+        };
+        assert!((first(&variant) - first(&literal)).abs() < 1e-12 * first(&literal));
+        // the blunder's u is its full-weight w-test: its residual from the mean of the others
+        let n = 40.0;
+        let others = (sample().iter().sum::<f64>() - sample()[7]) / (n - 1.0);
+        let e = sample()[7] - others;
+        let sigma0 = variant.trace.last().unwrap().sigma0;
+        // full weight: residual e (n - 1) / n, redundancy (n - 1) / n; times sqrt(rbar). (The
+        // soft weights of the others are 0.98 to 1, not 1: hence the tolerance.)
+        let expect = e * ((n - 1.0) / n).sqrt() * ((n - 1.0) / n).sqrt() / sigma0;
+        assert!(
+            (variant.u[7] - expect).abs() < 1e-3 * expect,
+            "{} vs {expect}",
+            variant.u[7]
+        );
+        // rejected, the blunder no longer pulls: its residual is e in both
+        assert!((literal.r[7] - e).abs() < 1e-3 * e && (variant.r[7] - e).abs() < 1e-3 * e);
+    }
+
+    #[test]
+    fn danish_redundancy_finds_the_blunder_on_the_leverage_point() {
+        // A blunder on the leverage point hides in its small residual: the literal u is small.
         let opts = with_method(Method::DanishRedundancy);
         let mut m = line(&[(30, 12.0)]);
         let a = run_schedule(&mut m, &opts, &mut |_| {});
         assert_eq!(a.status, Status::Converged);
         assert_eq!(flagged(&a), vec![30], "u {:?}", a.u);
-        // u = sqrt(ap) r / (sigma0 sqrt(rbar)) with rbar at the last iteration's weights: for
-        // the flagged point rbar is near one (it no longer pulls), for the others below one.
-        let last = a.trace.last().unwrap().sigma0;
-        for g in 0..30 {
-            let literal = a.r[g] / last;
-            assert!(a.u[g] >= literal * (1.0 - 1e-12), "{g}");
-        }
         let mut m = line(&[(30, 12.0)]);
         let d = run_schedule(&mut m, &Options::default(), &mut |_| {});
         assert!(flagged(&d) != vec![30], "literal danish {:?}", d.u);

@@ -1544,4 +1544,8 @@ impl<const B: usize, P: Projector<B>> Model for SchurModel<B, P> {
     fn redundancy_numbers(&mut self, weights: &[f64]) -> Option<Vec<f64>> {
         self.cofactors(weights).ok().map(|c| c.redundancy)
     }
+
+    fn redundancy_per_component(&mut self, weights: &[f64]) -> Option<Vec<f64>> {
+        self.cofactors(weights).ok().map(|c| c.component_redundancy)
+    }
 }

@@ -13,7 +13,7 @@
 //! gets its exact values from solves of S.
 
 use super::super::reduced::SparseVector;
-use super::precision::Cofactors;
+use super::precision::{Cofactors, ComponentRedundancy};
 use super::{Eval, Projector, SchurModel, SharedJacobian};
 use crate::robust::{ErrorSummary, ModelFailure, Status};
 
@@ -143,19 +143,20 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         let n_groups = self.groups.len();
         let mut redundancy = vec![f64::NAN; n_groups];
         let mut point_influence = vec![f64::NAN; n_groups];
+        let mut per_component = ComponentRedundancy::new(&self.groups);
         let vinv = &self.vinv_buffer;
         for (s, &o) in self.slot_obs.iter().enumerate() {
             let o = o as usize;
             let (e, w) = (&evals[s], weights[o]);
             let vi = &vinv[self.problem.observations[o].point as usize];
-            let mut hat = 0.0;
+            let mut r = [0.0; 2];
             let mut influence: f64 = 0.0;
-            for jp in &e.jp {
+            for (row, jp) in e.jp.iter().enumerate() {
                 let g = times3(vi, jp);
-                hat += w * (0..3).map(|c| jp[c] * g[c]).sum::<f64>();
+                r[row] = 1.0 - w * (0..3).map(|c| jp[c] * g[c]).sum::<f64>();
                 influence = influence.max(w * norm3(&g));
             }
-            redundancy[o] = self.groups[o].components as f64 - hat;
+            redundancy[o] = per_component.set(o, &r);
             point_influence[o] = influence;
         }
         for (i, vi) in vinv.iter().enumerate() {
@@ -166,8 +167,11 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 let g = n_obs + cg as usize;
                 let axes = control_axes(self.problem.control[cg as usize].z);
                 let w = weights[g];
-                redundancy[g] =
-                    axes.len() as f64 - axes.iter().map(|&a| w * vi[a * 4]).sum::<f64>();
+                let mut r = [0.0; 2];
+                for (k, &a) in axes.iter().enumerate() {
+                    r[k] = 1.0 - w * vi[a * 4];
+                }
+                redundancy[g] = per_component.set(g, &r);
                 point_influence[g] = axes
                     .iter()
                     .map(|&a| w * norm3(&[vi[a], vi[3 + a], vi[6 + a]]))
@@ -179,12 +183,13 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             let w = weights[g];
             match self.free[c.image as usize] {
                 None => {
-                    redundancy[g] = 3.0;
+                    redundancy[g] = per_component.set(g, &[1.0; 3]);
                     point_influence[g] = 0.0;
                 }
                 Some(f) => {
                     let q = &images_q[f as usize];
-                    redundancy[g] = 3.0 - w * (q[0][0] + q[1][1] + q[2][2]);
+                    let r: [f64; 3] = std::array::from_fn(|a| 1.0 - w * q[a][a]);
+                    redundancy[g] = per_component.set(g, &r);
                     point_influence[g] = (0..3)
                         .map(|a| w * (0..3).map(|r| q[r][a] * q[r][a]).sum::<f64>().sqrt())
                         .fold(0.0, f64::max);
@@ -193,7 +198,8 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         }
         for (k, prior) in self.problem.shared_priors.iter().enumerate() {
             let g = self.prior_group(k);
-            redundancy[g] = 1.0 - weights[g] * m_inv[prior.index * k_all + prior.index];
+            let r = 1.0 - weights[g] * m_inv[prior.index * k_all + prior.index];
+            redundancy[g] = per_component.set(g, &[r]);
         }
         // n - u, u = the unknowns: the points, the free image parameters, the shared ones.
         let components: usize = self.groups.iter().map(|g| g.components).sum();
@@ -224,6 +230,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             points,
             shared: m_inv,
             redundancy,
+            component_redundancy: per_component.values,
             point_influence,
             approximation: Some(approximation),
         })

@@ -8,7 +8,7 @@ use rayon::prelude::*;
 
 use super::approximate::Approximation;
 use super::{border, Eval, Projector, SchurModel, SharedJacobian};
-use crate::robust::{ModelFailure, Status};
+use crate::robust::{GroupInfo, ModelFailure, Status};
 
 /// Cofactors (inverse normal-equation blocks; times sigma0^2: covariances) and redundancy.
 #[derive(Debug, Clone)]
@@ -21,6 +21,8 @@ pub struct Cofactors<const B: usize> {
     pub shared: Vec<f64>,
     /// Per group: the sum over its components of diag(Q_vv P).
     pub redundancy: Vec<f64>,
+    /// Per component, group after group (as the residuals): diag(Q_vv P).
+    pub component_redundancy: Vec<f64>,
     /// Per group: the largest displacement of its object point caused by a bias of one unit
     /// (observation units) on one of its components.
     pub point_influence: Vec<f64>,
@@ -28,11 +30,37 @@ pub struct Cofactors<const B: usize> {
     pub approximation: Option<Approximation>,
 }
 
-/// What one point contributes: its cofactor, and per slot (redundancy, influence).
+/// What one point contributes: its cofactor, and per slot and control group (redundancy per
+/// component, influence).
 struct PointPart {
     q: [f64; 9],
-    slots: Vec<(f64, f64)>,
-    control: Vec<(f64, f64)>,
+    slots: Vec<([f64; 2], f64)>,
+    control: Vec<([f64; 2], f64)>,
+}
+
+/// Redundancy numbers per component, written group by group.
+pub(super) struct ComponentRedundancy {
+    offsets: Vec<usize>,
+    pub values: Vec<f64>,
+}
+
+impl ComponentRedundancy {
+    pub fn new(groups: &[GroupInfo]) -> Self {
+        let mut offsets = Vec::with_capacity(groups.len() + 1);
+        offsets.push(0);
+        for g in groups {
+            offsets.push(offsets[offsets.len() - 1] + g.components);
+        }
+        let values = vec![f64::NAN; offsets[groups.len()]];
+        ComponentRedundancy { offsets, values }
+    }
+
+    /// Stores group `g`'s first components from `r` and returns their sum.
+    pub fn set(&mut self, g: usize, r: &[f64]) -> f64 {
+        let (a, b) = (self.offsets[g], self.offsets[g + 1]);
+        self.values[a..b].copy_from_slice(&r[..b - a]);
+        r[..b - a].iter().sum()
+    }
 }
 
 impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
@@ -237,16 +265,17 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                         let w = weights[self.slot_obs[a] as usize];
                         let fa = image(a);
                         let qcc = fa.map(|f| block(f, f));
-                        let mut trace = 0.0;
+                        let mut traces = [0.0; 2];
                         let mut influence: f64 = 0.0;
                         for row in 0..2 {
+                            let trace = &mut traces[row];
                             let (jc, jp) = (&e.jc[row], &e.jp[row]);
                             // Q_pc jc + Q_pp jp + Q_pg jg: the point's response to this component.
                             let mut g = [0.0; 3];
                             for c in 0..3 {
                                 g[c] = (0..3).map(|k| q[c * 3 + k] * jp[k]).sum::<f64>();
                             }
-                            trace += (0..3).map(|c| jp[c] * g[c]).sum::<f64>();
+                            *trace += (0..3).map(|c| jp[c] * g[c]).sum::<f64>();
                             if let Some(qcc) = &qcc {
                                 let xa = &x[a - s0];
                                 let mut cross = [0.0; 3];
@@ -254,9 +283,10 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                                     cross[c] = -(0..B).map(|k| xa[k][c] * jc[k]).sum::<f64>();
                                     g[c] += cross[c];
                                 }
-                                trace += 2.0 * (0..3).map(|c| cross[c] * jp[c]).sum::<f64>();
+                                *trace += 2.0 * (0..3).map(|c| cross[c] * jp[c]).sum::<f64>();
                                 for r in 0..B {
-                                    trace += jc[r] * (0..B).map(|k| qcc[r][k] * jc[k]).sum::<f64>();
+                                    *trace +=
+                                        jc[r] * (0..B).map(|k| qcc[r][k] * jc[k]).sum::<f64>();
                                 }
                             }
                             if let Some(sh) = sh.filter(|sh| sh.count > 0) {
@@ -265,14 +295,14 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                                     let gt = sh.start + t;
                                     // jg Q_gg jg, jg Q_gp jp (twice), jc Q_cg jg (twice).
                                     for u in 0..sh.count {
-                                        trace += jg(t) * m_inv[gt * k_all + sh.start + u] * jg(u);
+                                        *trace += jg(t) * m_inv[gt * k_all + sh.start + u] * jg(u);
                                     }
                                     let qgp_jp: f64 = (0..3).map(|c| -xg[gt][c] * jp[c]).sum();
-                                    trace += 2.0 * jg(t) * qgp_jp;
+                                    *trace += 2.0 * jg(t) * qgp_jp;
                                     if let Some(f) = fa {
                                         let jc_qcg: f64 =
                                             (0..B).map(|r| jc[r] * qcg(f, r, gt)).sum();
-                                        trace += 2.0 * jc_qcg * jg(t);
+                                        *trace += 2.0 * jc_qcg * jg(t);
                                     }
                                     for c in 0..3 {
                                         g[c] -= xg[gt][c] * jg(t);
@@ -282,7 +312,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                             let norm = w * (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
                             influence = influence.max(norm);
                         }
-                        (2.0 - w * trace, influence)
+                        ([1.0 - w * traces[0], 1.0 - w * traces[1]], influence)
                     })
                     .collect();
                 let control = self
@@ -296,10 +326,10 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                         } else {
                             &[0, 1]
                         };
-                        let mut red = 0.0;
+                        let mut red = [0.0; 2];
                         let mut influence: f64 = 0.0;
-                        for &k in axes {
-                            red += 1.0 - w * q[k * 3 + k];
+                        for (a, &k) in axes.iter().enumerate() {
+                            red[a] = 1.0 - w * q[k * 3 + k];
                             let g: f64 = (0..3).map(|c| q[c * 3 + k].powi(2)).sum::<f64>();
                             influence = influence.max(w * g.sqrt());
                         }
@@ -312,21 +342,24 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         let n_groups = self.groups.len();
         let mut redundancy = vec![f64::NAN; n_groups];
         let mut point_influence = vec![f64::NAN; n_groups];
+        let mut per_component = ComponentRedundancy::new(&self.groups);
         for (i, part) in parts.iter().enumerate() {
             let (s0, _) = self.point_slots[i];
             for (k, &(r, g)) in part.slots.iter().enumerate() {
                 let o = self.slot_obs[s0 + k] as usize;
-                redundancy[o] = r;
+                redundancy[o] = per_component.set(o, &r);
                 point_influence[o] = g;
             }
             for (&cg, &(r, g)) in self.point_control.get(i).iter().zip(&part.control) {
-                redundancy[n_obs + cg as usize] = r;
-                point_influence[n_obs + cg as usize] = g;
+                let o = n_obs + cg as usize;
+                redundancy[o] = per_component.set(o, &r);
+                point_influence[o] = g;
             }
         }
         for (k, prior) in self.problem.shared_priors.iter().enumerate() {
             let g = self.prior_group(k);
-            redundancy[g] = 1.0 - weights[g] * m_inv[prior.index * k_all + prior.index];
+            let r = 1.0 - weights[g] * m_inv[prior.index * k_all + prior.index];
+            redundancy[g] = per_component.set(g, &[r]);
         }
         // Observed centres: Q of the image's X0, Y0, Z0; the influence is on the centre.
         for (k, c) in self.problem.centres.iter().enumerate() {
@@ -334,12 +367,13 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             let w = weights[g];
             match self.free[c.image as usize] {
                 None => {
-                    redundancy[g] = 3.0;
+                    redundancy[g] = per_component.set(g, &[1.0; 3]);
                     point_influence[g] = 0.0;
                 }
                 Some(f) => {
                     let q = block(f, f);
-                    redundancy[g] = 3.0 - w * (q[0][0] + q[1][1] + q[2][2]);
+                    let r: [f64; 3] = std::array::from_fn(|a| 1.0 - w * q[a][a]);
+                    redundancy[g] = per_component.set(g, &r);
                     point_influence[g] = (0..3)
                         .map(|a| w * (0..3).map(|r| q[r][a] * q[r][a]).sum::<f64>().sqrt())
                         .fold(0.0, f64::max);
@@ -352,6 +386,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             points: parts.into_iter().map(|p| p.q).collect(),
             shared: m_inv.clone(),
             redundancy,
+            component_redundancy: per_component.values,
             point_influence,
             approximation: None,
         })
@@ -639,6 +674,12 @@ mod tests {
         }
         let total: f64 = cof.redundancy.iter().sum();
         assert!((total - (rows - nu) as f64).abs() < 1e-7, "{total}");
+        // and per component, in the order of the residuals
+        assert_eq!(cof.component_redundancy.len(), row);
+        for (r, &got) in cof.component_redundancy.iter().enumerate() {
+            let want = redundancy_row(r);
+            assert!((got - want).abs() < 1e-8, "component {r}: {got} vs {want}");
+        }
         // Influence: the point displacement per unit bias, Q A^T P e_r restricted to the point.
         for k in 0..n_obs {
             let p = problem.observations[k].point as usize;
@@ -706,6 +747,14 @@ mod tests {
             .iter()
             .map(|g| g.components)
             .sum();
+        // per component: they add up to each group's number
+        let mut at = 0;
+        for (g, info) in model.groups.iter().enumerate() {
+            let parts = &approx.component_redundancy[at..at + info.components];
+            assert!((parts.iter().sum::<f64>() - approx.redundancy[g]).abs() < 1e-12);
+            at += info.components;
+        }
+        assert_eq!(at, approx.component_redundancy.len());
         let local: f64 = approx.redundancy[..n_obs + n_control].iter().sum();
         assert!(
             (local - (components - 3 * 9) as f64).abs() < 1e-9,
