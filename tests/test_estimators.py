@@ -132,6 +132,7 @@ def test_new_options_have_defaults_and_are_validated(block):
         "l1_floor": 0.01,
         "flag_u_above": 3.29,
         "redundancy_floor": 0.1,
+        "testable_share": 0.1,
         "snooping_critical": 3.29,
         "snooping_max_rounds": 100,
     }
@@ -143,6 +144,8 @@ def test_new_options_have_defaults_and_are_validated(block):
         krarup.adjust(project, method="igg3", settings={"igg3_k0": 3.5})
     with pytest.raises(krarup.OptionsError, match="redundancy_floor"):
         krarup.adjust(project, settings={"redundancy_floor": 0})
+    with pytest.raises(krarup.OptionsError, match="testable_share"):
+        krarup.adjust(project, method="danish_redundancy", settings={"testable_share": 1.5})
     with pytest.raises(krarup.OptionsError, match="tukey_c"):
         krarup.adjust(project, settings={"tukey_c": -1})
     with pytest.raises(krarup.OptionsError, match="unknown method"):
