@@ -227,3 +227,25 @@ def test_danish_redundancy_keeps_the_height_and_finds_the_planted_errors(tmp_pat
     assert not false_flags(result, truth), sorted(false_flags(result, truth))
     # the literal method finds the errors too, but rejects the good height here as well
     assert GOOD_HEIGHT in flagged(krarup.adjust(folder))
+
+
+def test_literal_danish_rejects_good_edge_planimetry_that_the_variant_keeps(tmp_path):
+    """Found by scanning 150 more clean blocks: at the block edge, the literal method rejected a
+    good control point only once, the planimetry of full control point 1097 on the perimeter
+    (80 % / 60 % overlap, 1 cm height sigma, seed 25). The variant keeps it."""
+    folder = tmp_path / "b"
+    simulate(
+        folder,
+        seed=25,
+        forward_overlap=0.8,
+        side_overlap=0.6,
+        sigma_control_z=0.01,
+        image_errors=0,
+        two_ray_errors=0,
+        control_errors=0,
+    )
+    edge = ("control_xy", "", "1097")
+    assert edge in flagged(krarup.adjust(folder))
+    result = krarup.adjust(folder, method="danish_redundancy")
+    assert result.status == "converged"
+    assert not result.gross_errors, result.gross_errors
