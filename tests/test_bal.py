@@ -130,3 +130,27 @@ def test_results_do_not_depend_on_the_thread_count(tmp_path):
     assert one.cost == two.cost
     assert np.array_equal(one.p, two.p)
     assert np.array_equal(one.points["xyz"], two.points["xyz"])
+
+
+def test_poor_starting_depths_are_recovered_exactly_without_extra_solves(tmp_path):
+    """Noise-free observations, every point started at three times its depth and the cameras
+    turned by about 0.1 rad: least squares must come back exactly. A step that overshoots is
+    shortened along its direction (residuals only) instead of solved again with more damping,
+    so there are no more solves than iterations (docs/method.md)."""
+    rng = np.random.default_rng(0)
+    cams = [
+        np.r_[rng.normal(0, 0.05, 3), i * 0.5 - 1.5, rng.normal(0, 0.1), 0.0, 500.0, 0.0, 0.0]
+        for i in range(6)
+    ]
+    pts = np.c_[rng.uniform(-2, 2, 60), rng.uniform(-2, 2, 60), rng.uniform(-12, -8, 60)]
+    obs = [(i, j, bal_project(c, x)) for j, x in enumerate(pts) for i, c in enumerate(cams)]
+    start_pts = pts * np.array([1.0, 1.0, 3.0])
+    start_cams = [np.r_[c[:3] + rng.normal(0, 0.1, 3), c[3:]] for c in cams]
+    path = tmp_path / "poor.txt"
+    write_bal(path, start_cams, start_pts, obs)
+    result = krarup.adjust(path, method="least_squares", threads=1)
+    assert result.status == "converged"
+    assert result.cost < 1e-9
+    damped = sum(t["damped"] for t in result.trace)
+    assert damped >= 1  # some step did overshoot
+    assert result.timings["solves"] == len(result.trace)

@@ -1445,49 +1445,64 @@ impl<const B: usize, P: Projector<B>> Model for SchurModel<B, P> {
                 }
                 Err(e) => return Err(e),
             };
-            let new_c: Vec<[f64; B]> = self
-                .problem
-                .params
-                .iter()
-                .zip(&step.dc)
-                .map(|(o, d)| std::array::from_fn(|k| o[k] + d[k]))
-                .collect();
-            let new_p: Vec<[f64; 3]> = self
-                .problem
-                .points
-                .iter()
-                .zip(&step.dp)
-                .map(|(x, d)| std::array::from_fn(|k| x[k] + d[k]))
-                .collect();
-            let t = Instant::now();
-            if !step.dg.is_empty() {
-                let new_g: Vec<f64> = shared_before
+            // Levenberg-Marquardt: a rejected step is first shortened along its own direction
+            // (a descent direction), which costs residuals only, before a new solve with more
+            // damping. Gauss-Newton (projects) retries with damping as SPEC.md section 1 says.
+            let lengths: &[f64] = match self.rule {
+                StepRule::LevenbergMarquardt => &[1.0, 0.5, 0.25],
+                _ => &[1.0],
+            };
+            for (k, &alpha) in lengths.iter().enumerate() {
+                let new_c: Vec<[f64; B]> = self
+                    .problem
+                    .params
                     .iter()
-                    .zip(&step.dg)
-                    .map(|(g, d)| g + d)
+                    .zip(&step.dc)
+                    .map(|(o, d)| std::array::from_fn(|i| o[i] + alpha * d[i]))
                     .collect();
-                self.projector.set_shared(&new_g);
-            }
-            self.residuals_at(&new_c, &new_p, &mut trial);
-            self.timings.evaluation += t.elapsed().as_secs_f64();
-            let after = self.weighted_ss(weights, &trial);
-            if after.is_finite() && after <= before * (1.0 + 1e-10) + f64::MIN_POSITIVE {
+                let new_p: Vec<[f64; 3]> = self
+                    .problem
+                    .points
+                    .iter()
+                    .zip(&step.dp)
+                    .map(|(x, d)| std::array::from_fn(|i| x[i] + alpha * d[i]))
+                    .collect();
+                let t = Instant::now();
+                if !step.dg.is_empty() {
+                    let new_g: Vec<f64> = shared_before
+                        .iter()
+                        .zip(&step.dg)
+                        .map(|(g, d)| g + alpha * d)
+                        .collect();
+                    self.projector.set_shared(&new_g);
+                }
+                self.residuals_at(&new_c, &new_p, &mut trial);
+                self.timings.evaluation += t.elapsed().as_secs_f64();
+                let after = self.weighted_ss(weights, &trial);
+                if !(after.is_finite() && after <= before * (1.0 + 1e-10) + f64::MIN_POSITIVE) {
+                    continue;
+                }
                 let max_correction = step
                     .dp
                     .iter()
                     .zip(&resolved)
                     .filter(|(_, &r)| r)
-                    .map(|(d, _)| d[0].abs().max(d[1].abs()).max(d[2].abs()))
+                    .map(|(d, _)| alpha * d[0].abs().max(d[1].abs()).max(d[2].abs()))
                     .fold(0.0, f64::max);
                 if self.rule == StepRule::LevenbergMarquardt {
-                    // Nielsen's update from the gain ratio of actual to predicted decrease.
-                    let rho = if step.predicted > 0.0 {
-                        (before - after) / step.predicted
+                    self.lambda = if k == 0 {
+                        // Nielsen's update from the gain ratio of actual to predicted decrease.
+                        let rho = if step.predicted > 0.0 {
+                            (before - after) / step.predicted
+                        } else {
+                            0.0
+                        };
+                        let factor = (1.0 - (2.0 * rho - 1.0).powi(3)).max(1.0 / 3.0);
+                        (lambda * factor).max(1e-10)
                     } else {
-                        0.0
+                        // The model promised too much: damp the next step as a retry would.
+                        lambda * 10.0
                     };
-                    let factor = (1.0 - (2.0 * rho - 1.0).powi(3)).max(1.0 / 3.0);
-                    self.lambda = (lambda * factor).max(1e-10);
                 }
                 self.problem.params = new_c;
                 self.problem.points = new_p;
@@ -1499,7 +1514,7 @@ impl<const B: usize, P: Projector<B>> Model for SchurModel<B, P> {
                 };
                 return Ok(StepReport {
                     max_correction,
-                    damped: attempt > 0,
+                    damped: attempt > 0 || k > 0,
                     relative_decrease,
                 });
             }
