@@ -587,24 +587,32 @@ impl<M: Model> Runner<'_, M> {
     /// weights, those the current residuals belong to.
     fn redundancy_numbers(&mut self) -> Result<Vec<f64>, ModelFailure> {
         let weights = self.last_weights.clone();
-        let unsupported = |message: String| ModelFailure {
-            kind: Status::Unsupported,
-            message,
-        };
-        let numbers = self.model.redundancy_numbers(&weights).ok_or_else(|| {
-            unsupported(format!(
-                "the method {} needs redundancy numbers, which this model could not compute (not implemented, or a singular system)",
-                self.opts.method
-            ))
-        })?;
+        let numbers = self
+            .model
+            .redundancy_numbers(&weights)
+            .ok_or_else(|| self.without_redundancy_numbers())?;
         if numbers.len() != self.groups.len() {
-            return Err(unsupported(format!(
-                "the model returned {} redundancy numbers for {} groups",
-                numbers.len(),
-                self.groups.len()
-            )));
+            return Err(ModelFailure {
+                kind: Status::Unsupported,
+                message: format!(
+                    "the model returned {} redundancy numbers for {} groups",
+                    numbers.len(),
+                    self.groups.len()
+                ),
+            });
         }
         Ok(numbers)
+    }
+
+    /// The failure of a method that needs redundancy numbers the model cannot give.
+    fn without_redundancy_numbers(&self) -> ModelFailure {
+        ModelFailure {
+            kind: Status::Unsupported,
+            message: format!(
+                "the method {} needs redundancy numbers, which this model could not compute (not implemented, or a singular system)",
+                self.opts.method
+            ),
+        }
     }
 
     /// Mean redundancy number of each group (sum over its components / components) at the
@@ -632,13 +640,7 @@ impl<M: Model> Runner<'_, M> {
             .model
             .redundancy_per_component(&weights)
             .filter(|c| c.len() == self.v.len())
-            .ok_or_else(|| ModelFailure {
-                kind: Status::Unsupported,
-                message: format!(
-                    "the method {} needs redundancy numbers, which this model could not compute (not implemented, or a singular system)",
-                    self.opts.method
-                ),
-            })?;
+            .ok_or_else(|| self.without_redundancy_numbers())?;
         // The first call comes after the least-squares phase, at full weights.
         let at_ls = self
             .ls_redundancy
