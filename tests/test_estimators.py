@@ -249,3 +249,18 @@ def test_literal_danish_rejects_good_edge_planimetry_that_the_variant_keeps(tmp_
     result = krarup.adjust(folder, method="danish_redundancy")
     assert result.status == "converged"
     assert not result.gross_errors, result.gross_errors
+
+
+def test_danish_redundancy_on_the_local_approximation(block):
+    """With precision_method = approximate the variant takes its redundancy numbers from the
+    local approximation (image numbers are upper bounds): it still finds the planted errors and
+    flags nothing else, and its u differ from the exact run's."""
+    truth = truth_of(block)
+    exact = krarup.adjust(block, method="danish_redundancy")
+    approx = krarup.adjust(
+        block, method="danish_redundancy", settings={"precision_method": "approximate"}
+    )
+    assert approx.status == "converged"
+    assert planted_many_rays(truth) <= flagged(approx)
+    assert not false_flags(approx, truth), sorted(false_flags(approx, truth))
+    assert not np.allclose(approx.u, exact.u)

@@ -15,7 +15,8 @@ mod precision;
 
 use crate::problem::BlockError;
 use crate::robust::{
-    GroupInfo, GroupKind, LinearSolver, Model, ModelFailure, Options, Status, StepReport,
+    GroupInfo, GroupKind, LinearSolver, Model, ModelFailure, Options, PrecisionMethod, Status,
+    StepReport,
 };
 pub use approximate::{Approximation, SAMPLE_SEED};
 pub use border::{SharedJacobian, SharedLayout, SharedPrior};
@@ -296,6 +297,8 @@ pub struct SchurModel<const B: usize, P: Projector<B>> {
     length_scale: f64,
     resolve_bound: f64,
     max_retries: usize,
+    /// Exact or approximate redundancy numbers for the methods that need them every iteration.
+    precision_method: PrecisionMethod,
     rule: StepRule,
     lambda: f64,
     timings: Timings,
@@ -575,6 +578,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             length_scale,
             resolve_bound: options.sigma0_min_weight,
             max_retries: options.max_damping_retries,
+            precision_method: options.precision_method,
             rule,
             lambda: 1e-4,
             timings: Timings::default(),
@@ -588,6 +592,17 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             held,
             held_blocks,
         })
+    }
+
+    /// Cofactors for a method that needs redundancy numbers every iteration (danish_redundancy,
+    /// snooping): exact, or, where `precision_method` says so, the local approximation without
+    /// its measured sample (its image redundancy numbers are upper bounds).
+    fn iteration_cofactors(&mut self, weights: &[f64]) -> Option<Cofactors<B>> {
+        if self.precision_method.approximates(self.reduced_unknowns()) {
+            self.approximate_cofactors(weights, 0).ok()
+        } else {
+            self.cofactors(weights).ok()
+        }
     }
 
     /// The problem with the current estimate.
@@ -1557,10 +1572,11 @@ impl<const B: usize, P: Projector<B>> Model for SchurModel<B, P> {
     }
 
     fn redundancy_numbers(&mut self, weights: &[f64]) -> Option<Vec<f64>> {
-        self.cofactors(weights).ok().map(|c| c.redundancy)
+        self.iteration_cofactors(weights).map(|c| c.redundancy)
     }
 
     fn redundancy_per_component(&mut self, weights: &[f64]) -> Option<Vec<f64>> {
-        self.cofactors(weights).ok().map(|c| c.component_redundancy)
+        self.iteration_cofactors(weights)
+            .map(|c| c.component_redundancy)
     }
 }
