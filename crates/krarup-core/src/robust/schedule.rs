@@ -674,15 +674,13 @@ impl<M: Model> Runner<'_, M> {
     ) -> Result<(Vec<f64>, Vec<f64>), ModelFailure> {
         let r = self.groups().r(&self.v);
         let d = self.redundancy_scale_if_needed()?;
-        let opts = self.opts.clone();
-        let (u, p) = self.groups().danish_weights(
+        Ok(self.groups().danish_weights(
             &r,
             self.scale(),
             f,
-            multiplier.then_some(&opts),
+            multiplier.then_some(&self.opts),
             d.as_deref(),
-        );
-        Ok((u, p))
+        ))
     }
 
     fn danish(&mut self, observer: &mut dyn FnMut(&TraceEntry)) -> Result<bool, ModelFailure> {

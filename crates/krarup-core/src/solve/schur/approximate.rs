@@ -13,7 +13,7 @@
 //! gets its exact values from solves of S.
 
 use super::super::reduced::SparseVector;
-use super::precision::{Cofactors, ComponentRedundancy};
+use super::precision::{centre_reliability, Cofactors, ComponentRedundancy};
 use super::{Eval, Projector, SchurModel, SharedJacobian};
 use crate::robust::{ErrorSummary, ModelFailure, Status};
 
@@ -181,20 +181,10 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         for (k, c) in self.problem.centres.iter().enumerate() {
             let g = self.centre_group(k);
             let w = weights[g];
-            match self.free[c.image as usize] {
-                None => {
-                    redundancy[g] = per_component.set(g, &[1.0; 3]);
-                    point_influence[g] = 0.0;
-                }
-                Some(f) => {
-                    let q = &images_q[f as usize];
-                    let r: [f64; 3] = std::array::from_fn(|a| 1.0 - w * q[a][a]);
-                    redundancy[g] = per_component.set(g, &r);
-                    point_influence[g] = (0..3)
-                        .map(|a| w * (0..3).map(|r| q[r][a] * q[r][a]).sum::<f64>().sqrt())
-                        .fold(0.0, f64::max);
-                }
-            }
+            let q = self.free[c.image as usize].map(|f| &images_q[f as usize]);
+            let (r, influence) = centre_reliability(q, w);
+            redundancy[g] = per_component.set(g, &r);
+            point_influence[g] = influence;
         }
         for (k, prior) in self.problem.shared_priors.iter().enumerate() {
             let g = self.prior_group(k);

@@ -38,6 +38,23 @@ struct PointPart {
     control: Vec<([f64; 2], f64)>,
 }
 
+/// An observed centre's redundancy per axis and the largest displacement of the centre per
+/// unit bias, from the cofactors `q` of its image (`None`: a fixed image, nothing to absorb).
+pub(super) fn centre_reliability<const B: usize>(
+    q: Option<&[[f64; B]; B]>,
+    w: f64,
+) -> ([f64; 3], f64) {
+    match q {
+        None => ([1.0; 3], 0.0),
+        Some(q) => (
+            std::array::from_fn(|a| 1.0 - w * q[a][a]),
+            (0..3)
+                .map(|a| w * (0..3).map(|r| q[r][a] * q[r][a]).sum::<f64>().sqrt())
+                .fold(0.0, f64::max),
+        ),
+    }
+}
+
 /// Redundancy numbers per component, written group by group.
 pub(super) struct ComponentRedundancy {
     offsets: Vec<usize>,
@@ -365,20 +382,10 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         for (k, c) in self.problem.centres.iter().enumerate() {
             let g = self.centre_group(k);
             let w = weights[g];
-            match self.free[c.image as usize] {
-                None => {
-                    redundancy[g] = per_component.set(g, &[1.0; 3]);
-                    point_influence[g] = 0.0;
-                }
-                Some(f) => {
-                    let q = block(f, f);
-                    let r: [f64; 3] = std::array::from_fn(|a| 1.0 - w * q[a][a]);
-                    redundancy[g] = per_component.set(g, &r);
-                    point_influence[g] = (0..3)
-                        .map(|a| w * (0..3).map(|r| q[r][a] * q[r][a]).sum::<f64>().sqrt())
-                        .fold(0.0, f64::max);
-                }
-            }
+            let q = self.free[c.image as usize].map(|f| block(f, f));
+            let (r, influence) = centre_reliability(q.as_ref(), w);
+            redundancy[g] = per_component.set(g, &r);
+            point_influence[g] = influence;
         }
         let images = self.free.iter().map(|f| f.map(|f| block(f, f))).collect();
         Ok(Cofactors {
