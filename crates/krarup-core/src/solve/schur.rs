@@ -439,7 +439,8 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 .map(|(k, c)| (c.point as usize, k as u32)),
         );
 
-        // Pairs of slots of one point in two free images make the blocks of the reduced system.
+        // Pairs of slots of one point in two free images make the blocks of the reduced system;
+        // made point by point, they come in slot order (row slot, then column slot).
         let mut pairs: Vec<(u32, u32, u32, u32)> = Vec::new(); // (col, row, slot_row, slot_col)
         for &(start, end) in &point_slots {
             for a in start..end {
@@ -456,27 +457,45 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 }
             }
         }
-        pairs.sort_unstable();
-        // Every free image has its diagonal block, even without observations (then singular).
+        // The block pattern, column by column with ascending rows; every free image has its
+        // diagonal block, even without observations (then singular). Counting, not sorting:
+        // setting up costs a fraction of one step.
+        let by_column = Lists::build(
+            n_free,
+            pairs
+                .iter()
+                .enumerate()
+                .map(|(p, q)| (q.0 as usize, p as u32)),
+        );
         let mut col_ptr = vec![0usize; n_free + 1];
         let mut rows = Vec::new();
-        let mut block_of_pair = Vec::with_capacity(pairs.len());
-        let mut k = 0;
-        for j in 0..n_free as u32 {
-            let mut last_row = None;
-            while k < pairs.len() && pairs[k].0 == j {
-                if last_row != Some(pairs[k].1) {
-                    rows.push(pairs[k].1 as usize);
-                    last_row = Some(pairs[k].1);
+        let mut block_of_pair = vec![0usize; pairs.len()];
+        let mut block_of_row = vec![usize::MAX; n_free];
+        for j in 0..n_free {
+            let start = rows.len();
+            for &p in by_column.get(j) {
+                let row = pairs[p as usize].1 as usize;
+                if block_of_row[row] == usize::MAX {
+                    block_of_row[row] = 0;
+                    rows.push(row);
                 }
-                block_of_pair.push(rows.len() - 1);
-                k += 1;
             }
-            if last_row != Some(j) {
-                rows.push(j as usize);
+            if block_of_row[j] == usize::MAX {
+                rows.push(j);
             }
-            col_ptr[j as usize + 1] = rows.len();
+            rows[start..].sort_unstable();
+            for (k, &row) in rows.iter().enumerate().skip(start) {
+                block_of_row[row] = k;
+            }
+            for &p in by_column.get(j) {
+                block_of_pair[p as usize] = block_of_row[pairs[p as usize].1 as usize];
+            }
+            for &row in &rows[start..] {
+                block_of_row[row] = usize::MAX;
+            }
+            col_ptr[j + 1] = rows.len();
         }
+        drop(by_column);
         let block_pairs = Lists::build(
             rows.len(),
             block_of_pair
@@ -1259,12 +1278,13 @@ impl PointMajor {
         order: &[u32],
         free_of_slot: impl Fn(usize) -> Option<u32>,
     ) -> PointMajor {
-        let mut sorted: Vec<(u32, u32, u32)> = pairs
+        // `pairs` come in slot order already.
+        let sorted: Vec<(u32, u32, u32)> = pairs
             .iter()
             .zip(block_of_pair)
             .map(|(p, &k)| (p.2, p.3, k as u32))
             .collect();
-        sorted.sort_unstable();
+        debug_assert!(sorted.windows(2).all(|w| w[0] <= w[1]));
         // Chunks big enough that adding the partial systems costs little next to the pairs.
         let chunk_pairs = (8 * n_blocks).max(16384);
         let mut chunks = Vec::new();
@@ -1370,7 +1390,7 @@ fn viewing_distance<const B: usize, P: Projector<B>>(
     for o in &problem.observations {
         per_image[o.image as usize].push(problem.points[o.point as usize]);
     }
-    let mut distances: Vec<f64> = per_image
+    let distances: Vec<f64> = per_image
         .iter()
         .enumerate()
         .filter(|(_, pts)| !pts.is_empty())
@@ -1386,21 +1406,25 @@ fn viewing_distance<const B: usize, P: Projector<B>>(
     if distances.is_empty() {
         return 1.0;
     }
-    distances.sort_by(f64::total_cmp);
     median(distances)
 }
 
 /// The median of a list (the mean of the middle two for an even count).
 pub(crate) fn median(mut values: Vec<f64>) -> f64 {
-    values.sort_by(f64::total_cmp);
     let n = values.len();
     if n == 0 {
         return f64::NAN;
     }
+    let (below, &mut middle, _) = values.select_nth_unstable_by(n / 2, f64::total_cmp);
     if n % 2 == 1 {
-        values[n / 2]
+        middle
     } else {
-        0.5 * (values[n / 2 - 1] + values[n / 2])
+        let lower = below
+            .iter()
+            .copied()
+            .max_by(f64::total_cmp)
+            .unwrap_or(middle);
+        0.5 * (lower + middle)
     }
 }
 
@@ -1578,5 +1602,19 @@ impl<const B: usize, P: Projector<B>> Model for SchurModel<B, P> {
     fn redundancy_per_component(&mut self, weights: &[f64]) -> Option<Vec<f64>> {
         self.iteration_cofactors(weights)
             .map(|c| c.component_redundancy)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::median;
+
+    #[test]
+    fn median_of_odd_even_and_empty_lists() {
+        assert_eq!(median(vec![3.0, -1.0, 2.0]), 2.0);
+        assert_eq!(median(vec![4.0, 1.0, 3.0, 2.0]), 2.5);
+        assert_eq!(median(vec![5.0, 5.0, 1.0, 9.0]), 5.0);
+        assert_eq!(median(vec![7.0]), 7.0);
+        assert!(median(Vec::new()).is_nan());
     }
 }
