@@ -442,7 +442,8 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         // Pairs of slots of one point in two free images make the blocks of the reduced system;
         // made point by point, they come in slot order (row slot, then column slot).
         let mut pairs: Vec<(u32, u32, u32, u32)> = Vec::new(); // (col, row, slot_row, slot_col)
-        for &(start, end) in &point_slots {
+        for &i in &order {
+            let (start, end) = point_slots[i as usize];
             for a in start..end {
                 let Some(fa) = free[image_of_slot(a)] else {
                     continue;
