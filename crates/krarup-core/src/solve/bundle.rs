@@ -100,14 +100,20 @@ impl Projector<6> for FrameProjector {
         );
     }
 
-    fn shared_jacobian(&self, image: usize, params: &[f64; 6], point: &[f64; 3]) -> SharedJacobian {
+    fn shared_jacobian_in(
+        &self,
+        rot: &OpkRotation,
+        image: usize,
+        params: &[f64; 6],
+        point: &[f64; 3],
+    ) -> SharedJacobian {
         let camera = self.camera_of[image];
         if !self.layout.is_free(camera) {
             return SharedJacobian::NONE;
         }
         let p = self
             .calibration(image)
-            .project_with_jacobians(params, point);
+            .project_rotated_with_jacobians(rot, params, point);
         self.layout
             .jacobian(camera, [&p.d_camera[0], &p.d_camera[1]])
     }

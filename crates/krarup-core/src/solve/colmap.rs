@@ -77,12 +77,6 @@ impl ColmapProjector {
     }
 }
 
-/// The camera-frame point R(w) X + t of a pose [w, t].
-fn camera_point(params: &[f64; 6], point: &[f64; 3]) -> [f64; 3] {
-    let rx = AngleAxisRotation::new(&[params[0], params[1], params[2]]).rotate(point);
-    [rx[0] + params[3], rx[1] + params[4], rx[2] + params[5]]
-}
-
 impl Projector<6> for ColmapProjector {
     type Frame = AngleAxisRotation;
 
@@ -156,13 +150,21 @@ impl Projector<6> for ColmapProjector {
         );
     }
 
-    fn shared_jacobian(&self, image: usize, params: &[f64; 6], point: &[f64; 3]) -> SharedJacobian {
+    fn shared_jacobian_in(
+        &self,
+        rot: &AngleAxisRotation,
+        image: usize,
+        params: &[f64; 6],
+        point: &[f64; 3],
+    ) -> SharedJacobian {
         let camera = self.camera_of_image[image];
         if !self.layout.is_free(camera) {
             return SharedJacobian::NONE;
         }
         let (model, k) = self.camera(image);
-        let (_, _, dk) = model.project_with_jacobians(k, &camera_point(params, point));
+        let rx = rot.rotate(point);
+        let p = [rx[0] + params[3], rx[1] + params[4], rx[2] + params[5]];
+        let (_, _, dk) = model.project_with_jacobians(k, &p);
         self.layout.jacobian(camera, [&dk[0], &dk[1]])
     }
 }
@@ -256,6 +258,12 @@ mod tests {
     use crate::geometry::quaternion_matrix;
     use crate::io::{ColmapCamera, ColmapFormat, ColmapImage, ColmapPoint2D, ColmapPoint3D};
     use crate::robust::{Method, Status};
+
+    /// The camera-frame point R(w) X + t of a pose [w, t].
+    fn camera_point(params: &[f64; 6], point: &[f64; 3]) -> [f64; 3] {
+        let rx = AngleAxisRotation::new(&[params[0], params[1], params[2]]).rotate(point);
+        [rx[0] + params[3], rx[1] + params[4], rx[2] + params[5]]
+    }
 
     #[test]
     fn projector_jacobians_match_finite_differences() {

@@ -76,9 +76,20 @@ pub trait Projector<const B: usize>: Sync {
     fn set_shared(&mut self, values: &[f64]) {
         let _ = values;
     }
-    /// The shared parameters an observation in `image` depends on, with its Jacobian.
+    /// The shared parameters an observation in `image` depends on, with its Jacobian (a model
+    /// with shared parameters implements [`Projector::shared_jacobian_in`]).
     fn shared_jacobian(&self, image: usize, params: &[f64; B], point: &[f64; 3]) -> SharedJacobian {
-        let _ = (image, params, point);
+        self.shared_jacobian_in(&self.frame(image, params), image, params, point)
+    }
+    /// The same in the image's frame.
+    fn shared_jacobian_in(
+        &self,
+        frame: &Self::Frame,
+        image: usize,
+        params: &[f64; B],
+        point: &[f64; 3],
+    ) -> SharedJacobian {
+        let _ = (frame, image, params, point);
         SharedJacobian::NONE
     }
 }

@@ -5,6 +5,7 @@
 
 use faer::linalg::solvers::{DenseSolveCore, Solve};
 use faer::{Mat, Side};
+use rayon::prelude::*;
 
 use super::super::reduced::{NotPositiveDefinite, ReducedSolver};
 use super::{Eval, Projector, SchurModel};
@@ -168,20 +169,24 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             return Vec::new();
         }
         let obs = &self.problem.observations;
+        let frames = self.frames(params);
         self.slot_obs
-            .iter()
+            .par_iter()
             .map(|&k| {
                 let o = &obs[k as usize];
-                self.projector.shared_jacobian(
-                    o.image as usize,
-                    &params[o.image as usize],
+                let image = o.image as usize;
+                self.projector.shared_jacobian_in(
+                    &frames[image],
+                    image,
+                    &params[image],
                     &points[o.point as usize],
                 )
             })
             .collect()
     }
 
-    /// Hgg, Hcg and Hpg accumulated, the points eliminated; sequential and in a fixed order.
+    /// Hgg, Hcg and Hpg accumulated, the points eliminated; in fixed chunks of points, added in
+    /// chunk order.
     #[allow(clippy::too_many_arguments)]
     pub(super) fn border_system(
         &self,
@@ -196,15 +201,80 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
     ) -> BorderSystem {
         let k_all = self.n_shared;
         let n_red = self.solver.pattern().n * B;
-        let mut scg = vec![vec![0.0; n_red]; k_all];
-        let mut hgg = vec![0.0; k_all * k_all];
-        let mut corr = vec![0.0; k_all * k_all];
-        let mut bg = vec![0.0; k_all];
-        let mut rcorr = vec![0.0; k_all];
+        let n_points = self.problem.points.len();
+        // Fixed chunks of points summed in order: the result does not depend on the threads.
+        // Each chunk holds its own K x n Hcg, so their number is bounded by memory too.
+        let by_memory = (BORDER_PART_BYTES / (8 * k_all * n_red.max(1)).max(1)).max(1);
+        let n_chunks = n_points.div_ceil(BORDER_CHUNK_POINTS).clamp(1, by_memory);
+        let chunk_len = n_points.div_ceil(n_chunks).max(1);
+        let parts: Vec<BorderPart> = (0..n_chunks)
+            .into_par_iter()
+            .map(|c| {
+                let mut part = BorderPart::new(k_all, n_red);
+                let points = c * chunk_len..((c + 1) * chunk_len).min(n_points);
+                self.border_chunk(points, evals, shared, weights, vinv, bpt, wy, &mut part);
+                part
+            })
+            .collect();
+        let mut total = BorderPart::new(k_all, n_red);
+        for part in &parts {
+            total.add(part);
+        }
+        let BorderPart {
+            scg,
+            mut hgg,
+            corr,
+            mut bg,
+            rcorr,
+        } = total;
+        for (k, prior) in self.problem.shared_priors.iter().enumerate() {
+            let g = self.prior_group(k);
+            let w = weights[g];
+            hgg[prior.index * k_all + prior.index] += w;
+            bg[prior.index] += w * v[self.offset_of(g)];
+        }
+        let hdiag: Vec<f64> = (0..k_all).map(|a| hgg[a * k_all + a]).collect();
+        let mut sgg = hgg;
+        for a in 0..k_all {
+            sgg[a * k_all + a] += lambda * hdiag[a];
+        }
+        for (x, c) in sgg.iter_mut().zip(&corr) {
+            *x -= c;
+        }
+        let rg = bg.iter().zip(&rcorr).map(|(b, c)| b - c).collect();
+        BorderSystem {
+            scg,
+            sgg,
+            rg,
+            bg,
+            hdiag,
+        }
+    }
+    /// The border's share of the points in `points`, added to `part`.
+    #[allow(clippy::too_many_arguments)]
+    fn border_chunk(
+        &self,
+        points: std::ops::Range<usize>,
+        evals: &[Eval<B>],
+        shared: &[SharedJacobian],
+        weights: &[f64],
+        vinv: &[[f64; 9]],
+        bpt: &[[f64; 3]],
+        wy: &SlotProducts<B>,
+        part: &mut BorderPart,
+    ) {
+        let k_all = self.n_shared;
+        let BorderPart {
+            scg,
+            hgg,
+            corr,
+            bg,
+            rcorr,
+        } = part;
         let mut hpg = vec![[0.0; 3]; k_all];
         let mut touched: Vec<usize> = Vec::new();
         let mut mark = vec![false; k_all];
-        for i in 0..self.problem.points.len() {
+        for i in points {
             if !self.active[i] {
                 continue;
             }
@@ -273,27 +343,50 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             }
             touched.clear();
         }
-        for (k, prior) in self.problem.shared_priors.iter().enumerate() {
-            let g = self.prior_group(k);
-            let w = weights[g];
-            hgg[prior.index * k_all + prior.index] += w;
-            bg[prior.index] += w * v[self.offset_of(g)];
+    }
+}
+
+/// Points per chunk of the border sums, and the most memory all chunks' Hcg may take.
+const BORDER_CHUNK_POINTS: usize = 1024;
+const BORDER_PART_BYTES: usize = 256 << 20;
+
+/// One chunk's share of the border: Hcg reduced (per shared parameter, a row over the reduced
+/// unknowns), Hgg, the point correction of Hgg, bg and the point correction of bg.
+struct BorderPart {
+    scg: Vec<Vec<f64>>,
+    hgg: Vec<f64>,
+    corr: Vec<f64>,
+    bg: Vec<f64>,
+    rcorr: Vec<f64>,
+}
+
+impl BorderPart {
+    fn new(k_all: usize, n_red: usize) -> Self {
+        BorderPart {
+            scg: vec![vec![0.0; n_red]; k_all],
+            hgg: vec![0.0; k_all * k_all],
+            corr: vec![0.0; k_all * k_all],
+            bg: vec![0.0; k_all],
+            rcorr: vec![0.0; k_all],
         }
-        let hdiag: Vec<f64> = (0..k_all).map(|a| hgg[a * k_all + a]).collect();
-        let mut sgg = hgg;
-        for a in 0..k_all {
-            sgg[a * k_all + a] += lambda * hdiag[a];
+    }
+
+    fn add(&mut self, other: &BorderPart) {
+        for (a, b) in self.scg.iter_mut().zip(&other.scg) {
+            for (x, y) in a.iter_mut().zip(b) {
+                *x += y;
+            }
         }
-        for (x, c) in sgg.iter_mut().zip(&corr) {
-            *x -= c;
-        }
-        let rg = bg.iter().zip(&rcorr).map(|(b, c)| b - c).collect();
-        BorderSystem {
-            scg,
-            sgg,
-            rg,
-            bg,
-            hdiag,
+        let pairs = [
+            (&mut self.hgg, &other.hgg),
+            (&mut self.corr, &other.corr),
+            (&mut self.bg, &other.bg),
+            (&mut self.rcorr, &other.rcorr),
+        ];
+        for (a, b) in pairs {
+            for (x, y) in a.iter_mut().zip(b) {
+                *x += y;
+            }
         }
     }
 }

@@ -448,7 +448,13 @@ mod tests {
                 self.cal.values[k] = v;
             }
         }
-        fn shared_jacobian(&self, _: usize, params: &[f64; 6], point: &[f64; 3]) -> SharedJacobian {
+        fn shared_jacobian_in(
+            &self,
+            _: &(),
+            _: usize,
+            params: &[f64; 6],
+            point: &[f64; 3],
+        ) -> SharedJacobian {
             let p = self.cal.project_with_jacobians(params, point);
             let mut out = SharedJacobian {
                 start: 0,
