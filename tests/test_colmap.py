@@ -39,8 +39,8 @@ def project(camera, q, t, x):
     return np.array([fx * u + cx, fy * v + cy])
 
 
-def synthetic_model(seed=0, noise=0.5, outliers=()):
-    """8 images (two cameras) around 150 points; every point seen in every image; one 2D point
+def synthetic_model(seed=0, noise=0.5, outliers=(), points=150):
+    """8 images (two cameras) around `points` points; every point seen in every image; one 2D point
     per image without a 3D point. Returns the model (perturbed starting values) as dicts and
     the list of observations (image index, point index) in group order."""
     rng = np.random.default_rng(seed)
@@ -60,7 +60,7 @@ def synthetic_model(seed=0, noise=0.5, outliers=()):
             "params": [700.0, 705.0, 320.0, 240.0],
         },
     ]
-    pts = rng.uniform(-1, 1, (150, 3))
+    pts = rng.uniform(-1, 1, (points, 3))
     images, obs = [], []
     for i in range(8):
         a = -0.4 + 0.8 * i / 7
@@ -435,6 +435,22 @@ def test_bad_binary_names_file_and_record(clean, tmp_path):
     with pytest.raises(krarup.InputError) as info:
         krarup.read_project(bad2)
     assert "record 1 " in str(info.value) and info.value.field == "TRACK"
+
+
+def test_intrinsics_results_do_not_depend_on_the_thread_count(tmp_path):
+    # 2,500 points: the border of the free intrinsics is summed in several chunks of points.
+    m, _ = synthetic_model(seed=6, points=2500, outliers=[(10, 40.0), (9000, -30.0)])
+    m["cameras"][0]["params"] = [816.0, 400.0, 300.0, -0.01]
+    folder = write_text(tmp_path / "sparse", m)
+    settings = {"intrinsics": "all"}
+    one, two = (
+        krarup.adjust(folder, method="danish", settings=settings, threads=t) for t in (1, 2)
+    )
+    assert one.status == two.status
+    assert one.cost == two.cost
+    assert np.array_equal(one.p, two.p)
+    assert np.array_equal(one.points["xyz"], two.points["xyz"])
+    assert [c["value"] for c in one.cameras] == [c["value"] for c in two.cameras]
 
 
 def test_intrinsics_on_request_are_estimated(tmp_path):
