@@ -278,7 +278,17 @@ struct LinearStep<const B: usize> {
     dp: Vec<[f64; 3]>,
     dg: Vec<f64>,
     predicted: f64,
+    /// The damping of the image parameters: more than asked for where the reduced system
+    /// needed it (see [`REDAMPINGS`]).
+    image_damping: f64,
 }
+
+/// Levenberg-Marquardt: how often a reduced system that is not positive definite (the gauge
+/// of a problem without datum, at a small damping) is damped ten times more on its diagonal
+/// and factorised again, before the step is given up. The points keep their damping, so the
+/// reduced system need not be summed again; the step is that of a system damped more on the
+/// image parameters than on the points, still a descent direction.
+const REDAMPINGS: usize = 3;
 
 /// The generic bundle model, ready for the schedule.
 pub struct SchurModel<const B: usize, P: Projector<B>> {
@@ -1017,13 +1027,27 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 }
             }
         }
+        let mut image_damping = lambda;
         let (x, dg) = match &border {
-            None => (
-                self.solver
-                    .solve(&blocks, &rhs)
-                    .map_err(|e| self.singular_reduced(e))?,
-                Vec::new(),
-            ),
+            None => {
+                let mut solved = self.solver.solve(&blocks, &rhs);
+                for _ in 0..REDAMPINGS {
+                    if solved.is_ok() || self.rule != StepRule::LevenbergMarquardt || lambda <= 0.0
+                    {
+                        break;
+                    }
+                    let more = 9.0 * image_damping;
+                    for (f, held) in self.held.iter().enumerate() {
+                        let kd = self.solver.pattern().diagonal(f);
+                        for r in (0..B).filter(|&r| !held[r]) {
+                            blocks[kd * B * B + r * B + r] += more * udiag_of_block[kd][r];
+                        }
+                    }
+                    image_damping *= 10.0;
+                    solved = self.solver.solve(&blocks, &rhs);
+                }
+                (solved.map_err(|e| self.singular_reduced(e))?, Vec::new())
+            }
             Some(system) => match border::solve_bordered(&mut self.solver, &blocks, &rhs, system) {
                 Ok((x, dg, solution)) => {
                     self.border_solution = Some(solution);
@@ -1098,7 +1122,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 let k = self.solver.pattern().diagonal(*f as usize);
                 let d = &udiag_of_block[k];
                 for a in 0..B {
-                    predicted += dc[j][a] * g[a] + lambda * d[a] * dc[j][a] * dc[j][a];
+                    predicted += dc[j][a] * g[a] + image_damping * d[a] * dc[j][a] * dc[j][a];
                 }
             }
         }
@@ -1124,6 +1148,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             dp,
             dg,
             predicted,
+            image_damping,
         })
     }
 }
@@ -1496,6 +1521,8 @@ impl<const B: usize, P: Projector<B>> Model for SchurModel<B, P> {
                 }
                 Err(e) => return Err(e),
             };
+            let redamped = step.image_damping > lambda;
+            lambda = lambda.max(step.image_damping);
             // Levenberg-Marquardt: a rejected step is first shortened along its own direction
             // (a descent direction), which costs residuals only, before a new solve with more
             // damping. Gauss-Newton (projects) retries with damping as SPEC.md section 1 says.
@@ -1565,7 +1592,7 @@ impl<const B: usize, P: Projector<B>> Model for SchurModel<B, P> {
                 };
                 return Ok(StepReport {
                     max_correction,
-                    damped: attempt > 0 || k > 0,
+                    damped: attempt > 0 || k > 0 || redamped,
                     relative_decrease,
                 });
             }
