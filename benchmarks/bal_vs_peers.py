@@ -311,23 +311,23 @@ def krarup_state() -> tuple[str | None, str | None]:
     return krarup.__version__, None
 
 
-def run_krarup(path: str, method: str, threads: int, settings: dict, repeat: int) -> dict:
-    """krarup.read_bal, then krarup.adjust; the numbers of the result (child process)."""
+def time_krarup(
+    project, method: str, threads: int, settings: dict, repeat: int, setup_s: float
+) -> tuple[object, dict]:
+    """krarup.adjust on a project already read, best of ``repeat``: the result and the numbers
+    every krarup row has (also used by colmap_vs_peers.py)."""
     import krarup
 
-    start = time.perf_counter()
-    project = krarup.read_bal(path)
-    read_s = time.perf_counter() - start
     result, seconds, peak, method_mem = timed_runs(
         repeat,
         lambda: krarup.adjust(project, method=method, threads=threads, settings=settings),
     )
-    out = {
+    return result, {
         "solver": "krarup",
         "method": method,
         "threads": threads,
         "settings": settings,
-        "setup_s": read_s,
+        "setup_s": setup_s,
         "solve_s": seconds,
         "peak_mib": peak,
         "memory_method": method_mem,
@@ -337,6 +337,16 @@ def run_krarup(path: str, method: str, threads: int, settings: dict, repeat: int
         "status": result.status,
         "sigma0": float(result.sigma0),
     }
+
+
+def run_krarup(path: str, method: str, threads: int, settings: dict, repeat: int) -> dict:
+    """krarup.read_bal, then krarup.adjust; the numbers of the result (child process)."""
+    import krarup
+
+    start = time.perf_counter()
+    project = krarup.read_bal(path)
+    read_s = time.perf_counter() - start
+    result, out = time_krarup(project, method, threads, settings, repeat, read_s)
     if method == "danish":
         gross = np.asarray(result.gross, dtype=bool)
         out["cost_kept"] = float(result.cost_kept)

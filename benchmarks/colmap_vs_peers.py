@@ -59,6 +59,7 @@ from bal_vs_peers import (
     ROBUST_LOSSES,
     child_peak_mib,
     in_child,
+    time_krarup,
     timed_runs,
 )
 
@@ -102,24 +103,7 @@ def run_krarup(path: str, method: str, threads: int, settings: dict, repeat: int
     start = time.perf_counter()
     model = krarup.read_colmap(path)
     read_s = time.perf_counter() - start
-    result, seconds, peak, memory_method = timed_runs(
-        repeat, lambda: krarup.adjust(model, method=method, threads=threads, settings=settings)
-    )
-    out = {
-        "solver": "krarup",
-        "method": method,
-        "threads": threads,
-        "settings": settings,
-        "setup_s": read_s,
-        "solve_s": seconds,
-        "peak_mib": peak,
-        "memory_method": memory_method,
-        "child_peak_mib": child_peak_mib(),
-        "cost": float(result.cost),
-        "iterations": len(result.trace),
-        "status": result.status,
-        "sigma0": float(result.sigma0),
-    }
+    result, out = time_krarup(model, method, threads, settings, repeat, read_s)
     with tempfile.TemporaryDirectory(prefix="colmap-vs-peers-") as tmp:
         result.export(tmp)
         final = model_cost(pycolmap.Reconstruction(tmp))
