@@ -445,6 +445,7 @@ impl PyResult_ {
         d.set_item("factorization", t.factorization)?;
         d.set_item("solves", t.solves)?;
         d.set_item("cg_iterations", t.cg_iterations)?;
+        d.set_item("redampings", t.redampings)?;
         d.set_item("sparse", self.outcome.sparse)?;
         Ok(d)
     }

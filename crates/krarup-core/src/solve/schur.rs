@@ -235,6 +235,8 @@ pub struct Timings {
     pub solves: usize,
     /// Conjugate-gradient iterations (iterative solver only).
     pub cg_iterations: usize,
+    /// Reduced systems damped more on their diagonal and factorised again (see [`REDAMPINGS`]).
+    pub redampings: usize,
 }
 
 /// Compressed lists: items of entry i are `items[ptr[i]..ptr[i + 1]]`.
@@ -1044,6 +1046,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                         }
                     }
                     image_damping *= 10.0;
+                    self.timings.redampings += 1;
                     solved = self.solver.solve(&blocks, &rhs);
                 }
                 (solved.map_err(|e| self.singular_reduced(e))?, Vec::new())
@@ -1646,7 +1649,83 @@ impl<const B: usize, P: Projector<B>> Model for SchurModel<B, P> {
 
 #[cfg(test)]
 mod tests {
-    use super::median;
+    use super::{median, Model, SchurModel, SchurProblem, StepRule};
+    use crate::robust::Options;
+    use crate::solve::BalProjector;
+
+    /// Four BAL cameras around 40 points, noise-free observations, perturbed starting values.
+    fn small_bal() -> SchurModel<9, BalProjector> {
+        let cameras: Vec<[f64; 9]> = (0..4)
+            .map(|i| {
+                let a = 0.15 * (i as f64 - 1.5);
+                [0.0, a, 0.0, 0.3 * i as f64, 0.0, -8.0, 600.0, -0.02, 0.001]
+            })
+            .collect();
+        let points: Vec<[f64; 3]> = (0..40)
+            .map(|j| {
+                let j = j as f64;
+                [
+                    (j * 0.37).sin() * 2.0,
+                    (j * 0.61).cos() * 1.5,
+                    (j * 0.23).sin(),
+                ]
+            })
+            .collect();
+        let mut observations = Vec::new();
+        for (i, c) in cameras.iter().enumerate() {
+            for (j, x) in points.iter().enumerate() {
+                let xy = super::Projector::project(&BalProjector, i, c, x);
+                observations.push((i as u32, j as u32, xy));
+            }
+        }
+        let start_cameras: Vec<[f64; 9]> = cameras
+            .iter()
+            .map(|c| std::array::from_fn(|k| c[k] + if k < 6 { 0.01 } else { 0.0 }))
+            .collect();
+        let start_points: Vec<[f64; 3]> = points
+            .iter()
+            .map(|x| [x[0] + 0.05, x[1] - 0.04, x[2] + 0.03])
+            .collect();
+        let problem = SchurProblem::structure_from_motion(
+            start_cameras,
+            vec![false; 4],
+            start_points,
+            observations.into_iter(),
+            1.0,
+            (0..4).map(|i| i.to_string()).collect(),
+            (0..40).map(|j| j.to_string()).collect(),
+        )
+        .unwrap();
+        SchurModel::new(
+            problem,
+            BalProjector,
+            &Options::default(),
+            StepRule::LevenbergMarquardt,
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn a_gauge_singular_reduced_system_is_damped_again_without_a_new_sum() {
+        // At a vanishing damping the seven gauge directions of a problem without datum leave
+        // the reduced system singular: it is damped more and factorised again, and the step
+        // still lowers the cost, with one sum of the reduced system.
+        let mut model = small_bal();
+        model.lambda = 1e-20;
+        let n = model.groups().len();
+        let mut v = vec![0.0; 2 * n];
+        model.residuals(&mut v);
+        let before: f64 = v.iter().map(|x| x * x).sum();
+        let report = model.step(&vec![1.0; n], &vec![1.0; n], &mut v).unwrap();
+        let after: f64 = v.iter().map(|x| x * x).sum();
+        let timings = model.timings();
+        assert!(timings.redampings >= 1, "{timings:?}");
+        assert_eq!(timings.solves, 1);
+        assert!(report.damped);
+        assert!(after < 0.5 * before, "{before} -> {after}");
+        // The next step starts from the damping that worked.
+        assert!(model.lambda > 1e-20);
+    }
 
     #[test]
     fn median_of_odd_even_and_empty_lists() {
