@@ -492,26 +492,32 @@ def ceres_problem(prob: BalProblem, loss: str, scale: float):
     return rec, ids, adjuster, adjuster.problem
 
 
+def time_ceres(problem, linear_solver: str, threads: int):
+    """One pyceres.solve of ``problem`` with Ceres's defaults but the linear solver, the threads
+    and the iteration limit: its summary, seconds, peak MiB and how the peak was measured (also
+    used by colmap_vs_peers.py)."""
+    import pyceres
+
+    options = pyceres.SolverOptions()
+    options.linear_solver_type = getattr(pyceres.LinearSolverType, linear_solver)
+    options.num_threads = threads
+    options.max_num_iterations = CERES_MAX_ITERATIONS
+    options.minimizer_progress_to_stdout = False
+    summary = pyceres.SolverSummary()
+    _, seconds, mib, method = timed_runs(1, lambda: pyceres.solve(options, problem, summary))
+    return summary, seconds, mib, method
+
+
 def run_ceres(
     prob: BalProblem, threads: int, linear_solver: str, loss: str, scale: float, repeat: int
 ) -> dict:
     """Build the problem and solve it with pyceres.solve (child process)."""
-    import pyceres
-
     setup_s, best, peak, method_mem = math.inf, math.inf, 0.0, ""
     for _ in range(repeat):  # a solve changes the reconstruction: rebuild for every run
         start = time.perf_counter()
         rec, ids, adjuster, problem = ceres_problem(prob, loss, scale)
         setup_s = min(setup_s, time.perf_counter() - start)
-        options = pyceres.SolverOptions()
-        options.linear_solver_type = getattr(pyceres.LinearSolverType, linear_solver)
-        options.num_threads = threads
-        options.max_num_iterations = CERES_MAX_ITERATIONS
-        options.minimizer_progress_to_stdout = False
-        summary = pyceres.SolverSummary()
-        _, seconds, mib, method_mem = timed_runs(
-            1, lambda o=options, p=problem, s=summary: pyceres.solve(o, p, s)
-        )
+        summary, seconds, mib, method_mem = time_ceres(problem, linear_solver, threads)
         best, peak = min(best, seconds), max(peak, mib)
     cams, points = bal_from_colmap(rec, ids, len(prob.cameras))
     final = cost_summary(prob, cams, points)

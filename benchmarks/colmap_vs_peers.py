@@ -50,7 +50,6 @@ from pathlib import Path
 
 import numpy as np
 from bal_vs_peers import (
-    CERES_MAX_ITERATIONS,
     CERES_SOLVERS,
     GOAL_COST,
     GOAL_DANISH,
@@ -59,8 +58,8 @@ from bal_vs_peers import (
     ROBUST_LOSSES,
     child_peak_mib,
     in_child,
+    time_ceres,
     time_krarup,
-    timed_runs,
 )
 
 STATUE = Path("/work/shared/data/colmap/StatueOfLiberty-sparse-06a8452a.tar.bz2")
@@ -138,7 +137,6 @@ def run_ceres(
     repeat: int,
 ) -> dict:
     """pycolmap's bundle-adjustment problem of the model, solved by pyceres (child process)."""
-    import pyceres
     import pycolmap
 
     pycolmap.logging.minloglevel = 2  # Ceres's warnings about failed steps: counted, not shown
@@ -165,15 +163,7 @@ def run_ceres(
         config.fix_gauge(getattr(pycolmap.BundleAdjustmentGauge, gauge))
         adjuster = pycolmap.create_default_ceres_bundle_adjuster(options, config, rec)
         setup_s = min(setup_s, time.perf_counter() - start)
-        solver_options = pyceres.SolverOptions()
-        solver_options.linear_solver_type = getattr(pyceres.LinearSolverType, solver)
-        solver_options.num_threads = threads
-        solver_options.max_num_iterations = CERES_MAX_ITERATIONS
-        solver_options.minimizer_progress_to_stdout = False
-        summary = pyceres.SolverSummary()
-        _, seconds, mib, memory_method = timed_runs(
-            1, lambda o=solver_options, p=adjuster.problem, s=summary: pyceres.solve(o, p, s)
-        )
+        summary, seconds, mib, memory_method = time_ceres(adjuster.problem, solver, threads)
         best, peak = min(best, seconds), max(peak, mib)
     final = model_cost(rec)
     out = {
