@@ -104,6 +104,31 @@ def test_danish_method_flags_the_outliers(tmp_path):
     assert danish.cost_kept < danish.cost
 
 
+def test_inexact_reweighting_steps_find_what_exact_steps_find(tmp_path):
+    """BAL input solves the steps of the reweighting phases inexactly (reweighting_tolerance
+    0.1, docs/method.md); least squares is always exact. Factorising every step instead must
+    flag the same observations and end at the same residuals to well below the noise (the
+    estimates themselves may differ by a similarity: BAL has no datum)."""
+    planted = [(5, 25.0), (40, -30.0), (333, 20.0), (700, 40.0)]
+    path, _ = synthetic(tmp_path, seed=1, outliers=planted)
+    project = krarup.read_project(path)
+    assert project.options["reweighting_tolerance"] == 0.1
+    ls = krarup.adjust(project, method="least_squares")
+    assert ls.timings["inexact_steps"] == 0
+    inexact = krarup.adjust(project, method="danish")
+    exact = krarup.adjust(project, method="danish", settings={"reweighting_tolerance": 0.0})
+    reweighting = sum(t["phase"] != "least_squares" for t in inexact.trace)
+    assert 0 < inexact.timings["inexact_steps"] <= reweighting
+    assert exact.timings["inexact_steps"] == 0
+    assert inexact.status == exact.status == "converged"
+    assert len(inexact.trace) == len(exact.trace)
+    assert np.array_equal(inexact.gross, exact.gross)
+    assert {k for k, _ in planted} <= set(np.flatnonzero(inexact.gross))
+    assert inexact.sigma0 == pytest.approx(exact.sigma0, rel=1e-3)
+    assert inexact.cost == pytest.approx(exact.cost, rel=1e-6)
+    assert np.abs(np.asarray(inexact.v) - np.asarray(exact.v)).max() < 0.01  # px
+
+
 def test_bad_bal_names_the_line(tmp_path):
     bad = tmp_path / "bad.txt"
     bad.write_text("1 2 2\n0 0 1.0 2.0\n0 5 1.0 2.0\n")
@@ -127,6 +152,8 @@ def test_results_do_not_depend_on_the_thread_count(tmp_path):
     # complement is summed in several chunks of points.
     path, _ = synthetic(tmp_path, seed=3, outliers=[(17, 30.0), (4000, -25.0)], points=1000)
     one, two = (krarup.adjust(path, method="danish", threads=t) for t in (1, 2))
+    # The reweighting steps are inexact (their sums over points also run in chunks).
+    assert one.timings["inexact_steps"] > 0
     assert one.cost == two.cost
     assert np.array_equal(one.p, two.p)
     assert np.array_equal(one.points["xyz"], two.points["xyz"])

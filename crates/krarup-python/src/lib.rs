@@ -446,6 +446,7 @@ impl PyResult_ {
         d.set_item("solves", t.solves)?;
         d.set_item("cg_iterations", t.cg_iterations)?;
         d.set_item("redampings", t.redampings)?;
+        d.set_item("inexact_steps", t.inexact_steps)?;
         d.set_item("sparse", self.outcome.sparse)?;
         Ok(d)
     }

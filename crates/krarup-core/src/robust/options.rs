@@ -302,6 +302,10 @@ pub struct Options {
     /// Also converged when a step lowers the weighted sum of squares by less than this fraction
     /// (0: off, the SPEC.md rule alone; BAL input starts from 1e-6, as Ceres does).
     pub function_tolerance: f64,
+    /// In the reweighting phases, solve each step's reduced system only to this relative
+    /// residual, by conjugate gradients preconditioned with the last factorised system (0: factorise
+    /// every step; BAL and COLMAP input start from 0.1). Least squares is always solved exactly.
+    pub reweighting_tolerance: f64,
     /// Norm b of the Lp method.
     pub lp_norm: f64,
     /// Huber's constant k on u.
@@ -381,6 +385,7 @@ impl Default for Options {
             flag_below: 0.1,
             convergence_ratio: 1e-5,
             function_tolerance: 0.0,
+            reweighting_tolerance: 0.0,
             lp_norm: 1.0,
             huber_k: 1.5,
             tukey_c: 4.685,
@@ -437,7 +442,7 @@ fn parse_bool(name: &str, value: &str) -> Result<bool, String> {
 
 impl Options {
     /// The names of all options, as accepted by [`Options::set`].
-    pub const NAMES: [&'static str; 47] = [
+    pub const NAMES: [&'static str; 48] = [
         "method",
         "ls_iterations",
         "ls_max_iterations",
@@ -463,6 +468,7 @@ impl Options {
         "flag_below",
         "convergence_ratio",
         "function_tolerance",
+        "reweighting_tolerance",
         "lp_norm",
         "huber_k",
         "tukey_c",
@@ -518,6 +524,7 @@ impl Options {
             "convergence_ratio" => self.convergence_ratio = parse_number(name, v)?,
             "lp_norm" => self.lp_norm = parse_number(name, v)?,
             "function_tolerance" => self.function_tolerance = parse_number(name, v)?,
+            "reweighting_tolerance" => self.reweighting_tolerance = parse_number(name, v)?,
             "huber_k" => self.huber_k = parse_number(name, v)?,
             "tukey_c" => self.tukey_c = parse_number(name, v)?,
             "cauchy_c" => self.cauchy_c = parse_number(name, v)?,
@@ -586,6 +593,7 @@ impl Options {
         let unit = [
             ("cg_tolerance", self.cg_tolerance),
             ("function_tolerance", self.function_tolerance),
+            ("reweighting_tolerance", self.reweighting_tolerance),
             ("drastic_extra_decrease", self.drastic_extra_decrease),
             ("normal_weight_floor", self.normal_weight_floor),
             ("sigma0_min_weight", self.sigma0_min_weight),

@@ -1,6 +1,7 @@
 //! The reweighting schedule of SPEC.md sections 4-8. It knows nothing about cameras: it drives
 //! any [`Model`] that reports residuals per observation group and takes one weighted step.
 
+use rayon::prelude::*;
 use serde::Serialize;
 
 use super::options::{Method, Options};
@@ -94,6 +95,13 @@ pub trait Model {
     ) -> Result<StepReport, ModelFailure>;
     /// Which object points (or other unknowns the convergence test watches) are resolved by `p`.
     fn resolved(&self, p: &[f64]) -> Vec<bool>;
+    /// The relative residual to which the following steps may solve their linear system
+    /// (0: exactly). The schedule sets it before every step: `reweighting_tolerance` in the
+    /// phases whose weights change from step to step, 0 in least squares. A model that always
+    /// solves exactly ignores it.
+    fn set_step_tolerance(&mut self, tolerance: f64) {
+        let _ = tolerance;
+    }
     /// Redundancy numbers at the current estimate with the normal-equation weights `weights`
     /// (as `step` gets them): per group, the sum over its components of the diagonal of
     /// Q_vv P, so that they add up to n - u. `None`: this model cannot compute them.
@@ -161,6 +169,12 @@ impl Phase {
             Phase::Igg3 => "igg3",
             Phase::L1 => "l1",
         }
+    }
+
+    /// Whether the weights change from step to step in this phase (all but least squares and
+    /// the least-squares rounds of data snooping).
+    pub fn reweights(self) -> bool {
+        !matches!(self, Phase::LeastSquares | Phase::Snooping)
     }
 }
 
@@ -341,23 +355,24 @@ impl Groups<'_> {
         multiplier: Option<&Options>,
         redundancy_scale: Option<&[f64]>,
     ) -> (Vec<f64>, Vec<f64>) {
-        let mut u = Vec::with_capacity(r.len());
-        let mut p = Vec::with_capacity(r.len());
-        for (g, info) in self.info.iter().enumerate() {
-            let m = match multiplier {
-                Some(o) if info.kind == GroupKind::Image => match info.rays {
-                    2 => o.multiplier_two_rays,
-                    3 => o.multiplier_three_rays,
+        // Each group on its own (an exp and a power each): in parallel, the same in any order.
+        self.info
+            .par_iter()
+            .enumerate()
+            .map(|(g, info)| {
+                let m = match multiplier {
+                    Some(o) if info.kind == GroupKind::Image => match info.rays {
+                        2 => o.multiplier_two_rays,
+                        3 => o.multiplier_three_rays,
+                        _ => 1.0,
+                    },
                     _ => 1.0,
-                },
-                _ => 1.0,
-            };
-            let scale = redundancy_scale.map_or(1.0, |d| d[g]);
-            let ug = m * info.ap.sqrt() * r[g] / (sigma0 * scale);
-            u.push(ug);
-            p.push(f.weight(ug));
-        }
-        (u, p)
+                };
+                let scale = redundancy_scale.map_or(1.0, |d| d[g]);
+                let ug = m * info.ap.sqrt() * r[g] / (sigma0 * scale);
+                (ug, f.weight(ug))
+            })
+            .unzip()
     }
 
     /// Standardized residuals u = sqrt(ap) r / scale and an M-estimator's weights.
@@ -524,6 +539,11 @@ impl<M: Model> Runner<'_, M> {
             .zip(p)
             .map(|(g, &pg)| g.ap * pg.clamp(floor, ceiling))
             .collect();
+        self.model.set_step_tolerance(if phase.reweights() {
+            self.opts.reweighting_tolerance
+        } else {
+            0.0
+        });
         let step = self.model.step(&weights, p, &mut self.v)?;
         self.last_weights = weights;
         let (sigma0, redundancy) = self.groups().sigma0(

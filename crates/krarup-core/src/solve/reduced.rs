@@ -69,12 +69,21 @@ enum Factor {
     },
 }
 
+/// A factorisation kept after its solve, for later solves with the same matrix.
+enum Kept {
+    Dense(faer::linalg::solvers::Llt<f64>),
+    Sparse(SparseLlt<usize, f64>),
+}
+
 /// A solver for one block pattern: symbolic analysis once, numeric factorisation each call.
 pub struct ReducedSolver {
     pattern: BlockPattern,
     factor: Factor,
     /// Conjugate-gradient iterations, summed over all solves.
     cg_iterations: usize,
+    /// Whether a solve keeps its factorisation (see [`ReducedSolver::solve_kept`]).
+    keep: bool,
+    kept: Option<Kept>,
 }
 
 impl ReducedSolver {
@@ -86,6 +95,8 @@ impl ReducedSolver {
                     pattern,
                     factor: Factor::Dense,
                     cg_iterations: 0,
+                    keep: false,
+                    kept: None,
                 })
             }
             SolverKind::Dense => {
@@ -93,6 +104,8 @@ impl ReducedSolver {
                     pattern,
                     factor: Factor::Dense,
                     cg_iterations: 0,
+                    keep: false,
+                    kept: None,
                 })
             }
             SolverKind::Iterative {
@@ -106,6 +119,8 @@ impl ReducedSolver {
                         max_iterations,
                     },
                     cg_iterations: 0,
+                    keep: false,
+                    kept: None,
                 })
             }
             SolverKind::Sparse => {}
@@ -121,6 +136,8 @@ impl ReducedSolver {
                 values,
             },
             cg_iterations: 0,
+            keep: false,
+            kept: None,
         })
     }
 
@@ -146,6 +163,35 @@ impl ReducedSolver {
     /// Whether the sparse factorisation is used.
     pub fn is_sparse(&self) -> bool {
         matches!(self.factor, Factor::Sparse { .. })
+    }
+
+    /// Keep (or stop keeping) the factorisation of each later solve, so that
+    /// [`ReducedSolver::solve_kept`] can apply its inverse; the iterative solver keeps none.
+    pub fn keep_factorisation(&mut self, keep: bool) {
+        self.keep = keep;
+        if !keep {
+            self.kept = None;
+        }
+    }
+
+    /// Whether a kept factorisation is at hand.
+    pub fn has_kept(&self) -> bool {
+        self.kept.is_some()
+    }
+
+    /// Overwrite `rhs` with S^-1 rhs for the S of the last solve that kept its factorisation;
+    /// false (and `rhs` unchanged) when there is none.
+    pub fn solve_kept(&self, rhs: &mut [f64]) -> bool {
+        let Some(kept) = &self.kept else {
+            return false;
+        };
+        let mut x =
+            faer::MatMut::from_column_major_slice_mut(rhs, self.pattern.n * self.pattern.b, 1);
+        match kept {
+            Kept::Dense(llt) => llt.solve_in_place(x.as_mut()),
+            Kept::Sparse(llt) => llt.solve_in_place(x.as_mut()),
+        }
+        true
     }
 
     /// Solve S x = rhs for the blocks of S (row-major 6x6, upper triangle by block columns).
@@ -187,6 +233,9 @@ impl ReducedSolver {
                     .llt(Side::Lower)
                     .map_err(dense_error)?;
                 llt.solve_in_place(x.as_mut());
+                if self.keep {
+                    self.kept = Some(Kept::Dense(llt));
+                }
             }
             Factor::Sparse {
                 symbolic,
@@ -201,6 +250,9 @@ impl ReducedSolver {
                 let llt = SparseLlt::try_new_with_symbolic(llt_symbolic.clone(), mat, Side::Upper)
                     .map_err(sparse_error)?;
                 llt.solve_in_place(x.as_mut());
+                if self.keep {
+                    self.kept = Some(Kept::Sparse(llt));
+                }
             }
             Factor::Iterative { .. } => {}
         }

@@ -11,6 +11,7 @@ use super::small::inverse_spd3;
 
 mod approximate;
 mod border;
+mod inexact;
 mod precision;
 
 use crate::problem::BlockError;
@@ -233,10 +234,12 @@ pub struct Timings {
     pub factorization: f64,
     /// Steps taken (including damped retries).
     pub solves: usize,
-    /// Conjugate-gradient iterations (iterative solver only).
+    /// Conjugate-gradient iterations (iterative solver and inexact steps).
     pub cg_iterations: usize,
     /// Reduced systems damped more on their diagonal and factorised again (see [`REDAMPINGS`]).
     pub redampings: usize,
+    /// Steps solved inexactly, without forming the reduced system (`reweighting_tolerance`).
+    pub inexact_steps: usize,
 }
 
 /// Compressed lists: items of entry i are `items[ptr[i]..ptr[i + 1]]`.
@@ -303,6 +306,8 @@ pub struct SchurModel<const B: usize, P: Projector<B>> {
     slot_obs: Vec<u32>,
     /// Slots of each point (contiguous).
     point_slots: Vec<(usize, usize)>,
+    /// Reduced-system index of each slot's image (`u32::MAX`: fixed image).
+    slot_free: Vec<u32>,
     /// Slots of each free image.
     image_slots: Lists,
     /// Control groups of each point.
@@ -324,6 +329,10 @@ pub struct SchurModel<const B: usize, P: Projector<B>> {
     precision_method: PrecisionMethod,
     rule: StepRule,
     lambda: f64,
+    /// Relative residual to which steps may be solved (0: exactly; see `inexact`).
+    step_tolerance: f64,
+    /// Conjugate-gradient iterations an inexact step may take.
+    inexact_max_cg: usize,
     timings: Timings,
     wy_buffer: Vec<([[f64; B]; 3], [[f64; 3]; B])>,
     block_buffer: Vec<f64>,
@@ -528,6 +537,9 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 .map(|(p, &b)| (b, p as u32)),
         );
         let pair_slots: Vec<(u32, u32)> = pairs.iter().map(|p| (p.2, p.3)).collect();
+        let slot_free: Vec<u32> = (0..slot_obs.len())
+            .map(|s| free[image_of_slot(s)].unwrap_or(u32::MAX))
+            .collect();
         let point_major = (rows.len() * B * B * 8 <= POINT_MAJOR_BYTES).then(|| {
             PointMajor::build(
                 rows.len(),
@@ -596,7 +608,9 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             }
             held_blocks.push((f, as_row, as_col));
         }
-        let solver = ReducedSolver::new(pattern, kind)?;
+        let mut solver = ReducedSolver::new(pattern, kind)?;
+        // Inexact reweighting steps are preconditioned by the last factorisation.
+        solver.keep_factorisation(options.reweighting_tolerance > 0.0 && n_shared == 0);
         let length_scale = match problem.length_scale {
             Some(h) => h,
             None => viewing_distance(&problem, &projector),
@@ -624,6 +638,9 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             precision_method: options.precision_method,
             rule,
             lambda: 1e-4,
+            step_tolerance: 0.0,
+            inexact_max_cg: inexact::INEXACT_MAX_CG,
+            slot_free,
             timings: Timings::default(),
             wy_buffer: Vec::new(),
             block_buffer: Vec::new(),
@@ -677,7 +694,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
     /// Time spent so far.
     pub fn timings(&self) -> Timings {
         Timings {
-            cg_iterations: self.solver.cg_iterations(),
+            cg_iterations: self.solver.cg_iterations() + self.timings.cg_iterations,
             ..self.timings
         }
     }
@@ -855,20 +872,18 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
     }
 
     /// One linear solve with Marquardt damping `lambda` (0: Gauss-Newton).
-    fn solve_corrections(
-        &mut self,
+    /// Per point: V^-1 of its damped normal block, its right-hand side b_p and the undamped
+    /// diagonal of V.
+    #[allow(clippy::type_complexity)]
+    fn point_blocks(
+        &self,
         evals: &[Eval<B>],
-        shared: &[SharedJacobian],
         weights: &[f64],
         v: &[f64],
         lambda: f64,
-    ) -> Result<LinearStep<B>, ModelFailure> {
-        let t0 = Instant::now();
+    ) -> Result<(Vec<[f64; 9]>, Vec<[f64; 3]>, Vec<[f64; 3]>), ModelFailure> {
         let n_obs = self.problem.observations.len();
         let slot_weight = |s: usize| weights[self.slot_obs[s] as usize];
-        let point_of_slot =
-            |s: usize| self.problem.observations[self.slot_obs[s] as usize].point as usize;
-        // Point blocks V (damped), right-hand sides b_p, V^-1, and the undamped diagonal.
         let point_blocks: Vec<Option<([f64; 9], [f64; 3], [f64; 3])>> =
             (0..self.problem.points.len())
                 .into_par_iter()
@@ -925,6 +940,22 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             bpt.push(b);
             vdiag.push(d);
         }
+        Ok((vinv, bpt, vdiag))
+    }
+
+    fn solve_corrections(
+        &mut self,
+        evals: &[Eval<B>],
+        shared: &[SharedJacobian],
+        weights: &[f64],
+        v: &[f64],
+        lambda: f64,
+    ) -> Result<LinearStep<B>, ModelFailure> {
+        let t0 = Instant::now();
+        let slot_weight = |s: usize| weights[self.slot_obs[s] as usize];
+        let point_of_slot =
+            |s: usize| self.problem.observations[self.slot_obs[s] as usize].point as usize;
+        let (vinv, bpt, vdiag) = self.point_blocks(evals, weights, v, lambda)?;
         // Per slot: W = w Jc^T Jp (B x 3) and Y = W V^-1.
         // Buffers kept from step to step: allocating them anew costs page faults.
         let mut wy = std::mem::take(&mut self.wy_buffer);
@@ -1513,7 +1544,21 @@ impl<const B: usize, P: Projector<B>> Model for SchurModel<B, P> {
         };
         let mut trial = vec![0.0; residuals.len()];
         for attempt in 0..=self.max_retries {
-            let step = match self.solve_corrections(&evals, &shared, weights, residuals, lambda) {
+            // The first try of a reweighting step may be inexact; a retry forms the system.
+            let inexact = if attempt == 0
+                && self.step_tolerance > 0.0
+                && self.n_shared == 0
+                && self.solver.has_kept()
+            {
+                self.inexact_corrections(&evals, weights, residuals, lambda)?
+            } else {
+                None
+            };
+            let solved = match inexact {
+                Some(step) => Ok(step),
+                None => self.solve_corrections(&evals, &shared, weights, residuals, lambda),
+            };
+            let step = match solved {
                 Ok(step) => step,
                 // Without a datum the undamped system is singular (the gauge): damp more.
                 Err(_)
@@ -1612,6 +1657,10 @@ impl<const B: usize, P: Projector<B>> Model for SchurModel<B, P> {
         })
     }
 
+    fn set_step_tolerance(&mut self, tolerance: f64) {
+        self.step_tolerance = tolerance;
+    }
+
     fn resolved(&self, p: &[f64]) -> Vec<bool> {
         let n_obs = self.problem.observations.len();
         let bound = self.resolve_bound;
@@ -1654,7 +1703,7 @@ mod tests {
     use crate::solve::BalProjector;
 
     /// Four BAL cameras around 40 points, noise-free observations, perturbed starting values.
-    fn small_bal() -> SchurModel<9, BalProjector> {
+    pub(super) fn small_bal() -> SchurModel<9, BalProjector> {
         let cameras: Vec<[f64; 9]> = (0..4)
             .map(|i| {
                 let a = 0.15 * (i as f64 - 1.5);

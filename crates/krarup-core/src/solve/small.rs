@@ -39,6 +39,11 @@ pub fn inverse_spd3(m: &[f64; 9]) -> Option<[f64; 9]> {
     Some([a00, a01, a02, a01, a11, a12, a02, a12, a22])
 }
 
+/// m v for a 3 x 3 m (row-major).
+pub fn times3(m: &[f64; 9], v: &[f64; 3]) -> [f64; 3] {
+    std::array::from_fn(|r| m[r * 3] * v[0] + m[r * 3 + 1] * v[1] + m[r * 3 + 2] * v[2])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -13,6 +13,7 @@
 //! gets its exact values from solves of S.
 
 use super::super::reduced::SparseVector;
+use super::super::small::times3;
 use super::precision::{centre_reliability, Cofactors, ComponentRedundancy};
 use super::{Eval, Projector, SchurModel, SharedJacobian};
 use crate::robust::{ErrorSummary, ModelFailure, Status};
@@ -464,11 +465,6 @@ fn control_axes(z: bool) -> &'static [usize] {
     } else {
         &[0, 1]
     }
-}
-
-/// m v for a symmetric 3 x 3 m (row-major).
-fn times3(m: &[f64; 9], v: &[f64; 3]) -> [f64; 3] {
-    std::array::from_fn(|r| m[r * 3] * v[0] + m[r * 3 + 1] * v[1] + m[r * 3 + 2] * v[2])
 }
 
 fn norm3(v: &[f64; 3]) -> f64 {
