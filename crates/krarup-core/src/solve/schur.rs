@@ -335,6 +335,7 @@ pub struct SchurModel<const B: usize, P: Projector<B>> {
     inexact_max_cg: usize,
     timings: Timings,
     wy_buffer: Vec<([[f64; B]; 3], [[f64; 3]; B])>,
+    eval_buffer: Vec<Eval<B>>,
     block_buffer: Vec<f64>,
     /// V^-1 of each point from the last linear solve.
     vinv_buffer: Vec<[f64; 9]>,
@@ -643,6 +644,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             slot_free,
             timings: Timings::default(),
             wy_buffer: Vec::new(),
+            eval_buffer: Vec::new(),
             block_buffer: Vec::new(),
             vinv_buffer: Vec::new(),
             n_shared,
@@ -719,8 +721,22 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
     }
 
     fn evaluate_slots(&self, params: &[[f64; B]], points: &[[f64; 3]]) -> Vec<Eval<B>> {
+        let mut evals = Vec::new();
+        self.evaluate_slots_into(params, points, &mut evals);
+        evals
+    }
+
+    /// [`Self::evaluate_slots`] into a buffer kept from step to step (a new one of that size
+    /// costs page faults every step).
+    fn evaluate_slots_into(
+        &self,
+        params: &[[f64; B]],
+        points: &[[f64; 3]],
+        evals: &mut Vec<Eval<B>>,
+    ) {
         let obs = &self.problem.observations;
         let frames = self.frames(params);
+        evals.clear();
         self.slot_obs
             .par_iter()
             .map(|&k| {
@@ -738,7 +754,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                     jp,
                 }
             })
-            .collect()
+            .collect_into_vec(evals);
     }
 
     fn residuals_at(&self, params: &[[f64; B]], points: &[[f64; 3]], out: &mut [f64]) {
@@ -872,6 +888,63 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
     }
 
     /// One linear solve with Marquardt damping `lambda` (0: Gauss-Newton).
+    /// Point `i`'s V^-1 (damped), right-hand side b_p and undamped diagonal of V; `None`
+    /// when V is singular.
+    #[inline]
+    fn point_block(
+        &self,
+        i: usize,
+        evals: &[Eval<B>],
+        weights: &[f64],
+        v: &[f64],
+        lambda: f64,
+    ) -> Option<([f64; 9], [f64; 3], [f64; 3])> {
+        if !self.active[i] {
+            return Some(([0.0; 9], [0.0; 3], [0.0; 3]));
+        }
+        let (s0, s1) = self.point_slots[i];
+        let mut m = [0.0; 9];
+        let mut bp = [0.0; 3];
+        for s in s0..s1 {
+            let (e, w) = (&evals[s], weights[self.slot_obs[s] as usize]);
+            for r in 0..2 {
+                for a in 0..3 {
+                    bp[a] += w * e.jp[r][a] * e.v[r];
+                    for c in 0..3 {
+                        m[a * 3 + c] += w * e.jp[r][a] * e.jp[r][c];
+                    }
+                }
+            }
+        }
+        let n_obs = self.problem.observations.len();
+        for &cg in self.point_control.get(i) {
+            let c = &self.problem.control[cg as usize];
+            let at = self.control_offsets[cg as usize];
+            let w = weights[n_obs + cg as usize];
+            if c.z {
+                m[8] += w;
+                bp[2] += w * v[at];
+            } else {
+                m[0] += w;
+                m[4] += w;
+                bp[0] += w * v[at];
+                bp[1] += w * v[at + 1];
+            }
+        }
+        let diag = [m[0], m[4], m[8]];
+        for a in 0..3 {
+            m[a * 4] *= 1.0 + lambda;
+        }
+        inverse_spd3(&m).map(|inv| (inv, bp, diag))
+    }
+
+    fn singular_point(&self, i: usize) -> ModelFailure {
+        ModelFailure {
+            kind: Status::Singular,
+            message: format!("the normal equations of point '{}' are singular (its rays and control do not fix it)", self.problem.point_names[i]),
+        }
+    }
+
     /// Per point: V^-1 of its damped normal block, its right-hand side b_p and the undamped
     /// diagonal of V.
     #[allow(clippy::type_complexity)]
@@ -882,59 +955,17 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         v: &[f64],
         lambda: f64,
     ) -> Result<(Vec<[f64; 9]>, Vec<[f64; 3]>, Vec<[f64; 3]>), ModelFailure> {
-        let n_obs = self.problem.observations.len();
-        let slot_weight = |s: usize| weights[self.slot_obs[s] as usize];
         let point_blocks: Vec<Option<([f64; 9], [f64; 3], [f64; 3])>> =
             (0..self.problem.points.len())
                 .into_par_iter()
-                .map(|i| {
-                    if !self.active[i] {
-                        return Some(([0.0; 9], [0.0; 3], [0.0; 3]));
-                    }
-                    let (s0, s1) = self.point_slots[i];
-                    let mut m = [0.0; 9];
-                    let mut bp = [0.0; 3];
-                    for s in s0..s1 {
-                        let (e, w) = (&evals[s], slot_weight(s));
-                        for r in 0..2 {
-                            for a in 0..3 {
-                                bp[a] += w * e.jp[r][a] * e.v[r];
-                                for c in 0..3 {
-                                    m[a * 3 + c] += w * e.jp[r][a] * e.jp[r][c];
-                                }
-                            }
-                        }
-                    }
-                    for &cg in self.point_control.get(i) {
-                        let c = &self.problem.control[cg as usize];
-                        let at = self.control_offsets[cg as usize];
-                        let w = weights[n_obs + cg as usize];
-                        if c.z {
-                            m[8] += w;
-                            bp[2] += w * v[at];
-                        } else {
-                            m[0] += w;
-                            m[4] += w;
-                            bp[0] += w * v[at];
-                            bp[1] += w * v[at + 1];
-                        }
-                    }
-                    let diag = [m[0], m[4], m[8]];
-                    for a in 0..3 {
-                        m[a * 4] *= 1.0 + lambda;
-                    }
-                    inverse_spd3(&m).map(|inv| (inv, bp, diag))
-                })
+                .map(|i| self.point_block(i, evals, weights, v, lambda))
                 .collect();
         let mut vinv = Vec::with_capacity(point_blocks.len());
         let mut bpt = Vec::with_capacity(point_blocks.len());
         let mut vdiag = Vec::with_capacity(point_blocks.len());
         for (i, r) in point_blocks.into_iter().enumerate() {
             let Some((m, b, d)) = r else {
-                return Err(ModelFailure {
-                    kind: Status::Singular,
-                    message: format!("the normal equations of point '{}' are singular (its rays and control do not fix it)", self.problem.point_names[i]),
-                });
+                return Err(self.singular_point(i));
             };
             vinv.push(m);
             bpt.push(b);
@@ -1532,7 +1563,62 @@ impl<const B: usize, P: Projector<B>> Model for SchurModel<B, P> {
     ) -> Result<StepReport, ModelFailure> {
         let t0 = Instant::now();
         // `residuals` holds those of the current estimate (the schedule keeps them current).
-        let evals = self.evaluate_slots(&self.problem.params, &self.problem.points);
+        let mut evals = std::mem::take(&mut self.eval_buffer);
+        self.evaluate_slots_into(&self.problem.params, &self.problem.points, &mut evals);
+        let outcome = self.step_from(&evals, t0, weights, p, residuals);
+        self.eval_buffer = evals;
+        outcome
+    }
+
+    fn set_step_tolerance(&mut self, tolerance: f64) {
+        self.step_tolerance = tolerance;
+    }
+
+    fn resolved(&self, p: &[f64]) -> Vec<bool> {
+        let n_obs = self.problem.observations.len();
+        let bound = self.resolve_bound;
+        (0..self.problem.points.len())
+            .into_par_iter()
+            .map(|i| {
+                let (s0, s1) = self.point_slots[i];
+                let images = (s0..s1)
+                    .filter(|&s| p[self.slot_obs[s] as usize] >= bound)
+                    .count();
+                let (mut xy, mut z) = (false, false);
+                for &cg in self.point_control.get(i) {
+                    if p[n_obs + cg as usize] >= bound {
+                        if self.problem.control[cg as usize].z {
+                            z = true;
+                        } else {
+                            xy = true;
+                        }
+                    }
+                }
+                images >= 2 || (images == 1 && (xy || z)) || (xy && z)
+            })
+            .collect()
+    }
+
+    fn redundancy_numbers(&mut self, weights: &[f64]) -> Option<Vec<f64>> {
+        self.iteration_cofactors(weights).map(|c| c.redundancy)
+    }
+
+    fn redundancy_per_component(&mut self, weights: &[f64]) -> Option<Vec<f64>> {
+        self.iteration_cofactors(weights)
+            .map(|c| c.component_redundancy)
+    }
+}
+
+impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
+    /// One step from the Jacobians `evals` at the current estimate (see [`Model::step`]).
+    fn step_from(
+        &mut self,
+        evals: &[Eval<B>],
+        t0: Instant,
+        weights: &[f64],
+        p: &[f64],
+        residuals: &mut [f64],
+    ) -> Result<StepReport, ModelFailure> {
         let shared = self.evaluate_shared(&self.problem.params, &self.problem.points);
         let shared_before = self.projector.shared_values();
         self.timings.evaluation += t0.elapsed().as_secs_f64();
@@ -1550,13 +1636,13 @@ impl<const B: usize, P: Projector<B>> Model for SchurModel<B, P> {
                 && self.n_shared == 0
                 && self.solver.has_kept()
             {
-                self.inexact_corrections(&evals, weights, residuals, lambda)?
+                self.inexact_corrections(evals, weights, residuals, lambda)?
             } else {
                 None
             };
             let solved = match inexact {
                 Some(step) => Ok(step),
-                None => self.solve_corrections(&evals, &shared, weights, residuals, lambda),
+                None => self.solve_corrections(evals, &shared, weights, residuals, lambda),
             };
             let step = match solved {
                 Ok(step) => step,
@@ -1655,44 +1741,6 @@ impl<const B: usize, P: Projector<B>> Model for SchurModel<B, P> {
                 "no step reduced the weighted sum of squares ({before:.6e}), even with damping"
             ),
         })
-    }
-
-    fn set_step_tolerance(&mut self, tolerance: f64) {
-        self.step_tolerance = tolerance;
-    }
-
-    fn resolved(&self, p: &[f64]) -> Vec<bool> {
-        let n_obs = self.problem.observations.len();
-        let bound = self.resolve_bound;
-        (0..self.problem.points.len())
-            .into_par_iter()
-            .map(|i| {
-                let (s0, s1) = self.point_slots[i];
-                let images = (s0..s1)
-                    .filter(|&s| p[self.slot_obs[s] as usize] >= bound)
-                    .count();
-                let (mut xy, mut z) = (false, false);
-                for &cg in self.point_control.get(i) {
-                    if p[n_obs + cg as usize] >= bound {
-                        if self.problem.control[cg as usize].z {
-                            z = true;
-                        } else {
-                            xy = true;
-                        }
-                    }
-                }
-                images >= 2 || (images == 1 && (xy || z)) || (xy && z)
-            })
-            .collect()
-    }
-
-    fn redundancy_numbers(&mut self, weights: &[f64]) -> Option<Vec<f64>> {
-        self.iteration_cofactors(weights).map(|c| c.redundancy)
-    }
-
-    fn redundancy_per_component(&mut self, weights: &[f64]) -> Option<Vec<f64>> {
-        self.iteration_cofactors(weights)
-            .map(|c| c.component_redundancy)
     }
 }
 

@@ -87,7 +87,6 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         lambda: f64,
     ) -> Result<Option<LinearStep<B>>, ModelFailure> {
         let t0 = Instant::now();
-        let (vinv, bpt, _) = self.point_blocks(evals, weights, v, lambda)?;
         let n_free = self.solver.pattern().n;
         let n = n_free * B;
         let slot_weight: Vec<f64> = self
@@ -96,35 +95,58 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             .map(|&k| weights[k as usize])
             .collect();
         let slot_free = &self.slot_free;
-        let chunks = point_chunks(bpt.len());
-        // Per free image, from the image observations: the gradient g, the reduced right-hand
-        // side and the diagonal of U, as [g | rhs | diag] of n each.
-        let sums = chunked_sum::<B>(&chunks, 3 * n_free, |(i0, i1), out| {
-            let (g, rest) = out.split_at_mut(n_free);
-            let (r, d) = rest.split_at_mut(n_free);
-            for i in i0..i1 {
-                let zb = times3(&vinv[i], &bpt[i]);
-                let (s0, s1) = self.point_slots[i];
-                for s in s0..s1 {
-                    let f = slot_free[s];
-                    if f == u32::MAX {
-                        continue;
-                    }
-                    let (e, w) = (&evals[s], slot_weight[s]);
-                    let jpz = jp_times(e, &zb);
-                    let t = [e.v[0] - jpz[0], e.v[1] - jpz[1]];
-                    let f = f as usize;
-                    let (g, r, d) = (&mut g[f], &mut r[f], &mut d[f]);
-                    for a in 0..B {
-                        let (j0, j1) = (e.jc[0][a], e.jc[1][a]);
-                        g[a] += w * (j0 * e.v[0] + j1 * e.v[1]);
-                        r[a] += w * (j0 * t[0] + j1 * t[1]);
-                        d[a] += w * (j0 * j0 + j1 * j1);
+        let chunks = point_chunks(self.problem.points.len());
+        // One pass, chunk by chunk: each point's block (V^-1 and b_p), and per free image the
+        // gradient g, the reduced right-hand side and the diagonal of U from the image
+        // observations, as [g | rhs | diag] of n_free blocks each.
+        type PointPart = (Vec<[f64; 9]>, Vec<[f64; 3]>);
+        let parts: Vec<Result<(Vec<[f64; B]>, PointPart), usize>> = chunks
+            .par_iter()
+            .map(|&(i0, i1)| {
+                let mut out = vec![[0.0; B]; 3 * n_free];
+                let (g, rest) = out.split_at_mut(n_free);
+                let (r, d) = rest.split_at_mut(n_free);
+                let (mut vinv, mut bpt) = (Vec::with_capacity(i1 - i0), Vec::new());
+                bpt.reserve(i1 - i0);
+                for i in i0..i1 {
+                    let (vi, bp, _) = self.point_block(i, evals, weights, v, lambda).ok_or(i)?;
+                    let zb = times3(&vi, &bp);
+                    vinv.push(vi);
+                    bpt.push(bp);
+                    let (s0, s1) = self.point_slots[i];
+                    for s in s0..s1 {
+                        let f = slot_free[s];
+                        if f == u32::MAX {
+                            continue;
+                        }
+                        let (e, w) = (&evals[s], slot_weight[s]);
+                        let jpz = jp_times(e, &zb);
+                        let t = [e.v[0] - jpz[0], e.v[1] - jpz[1]];
+                        let f = f as usize;
+                        let (g, r, d) = (&mut g[f], &mut r[f], &mut d[f]);
+                        for a in 0..B {
+                            let (j0, j1) = (e.jc[0][a], e.jc[1][a]);
+                            g[a] += w * (j0 * e.v[0] + j1 * e.v[1]);
+                            r[a] += w * (j0 * t[0] + j1 * t[1]);
+                            d[a] += w * (j0 * j0 + j1 * j1);
+                        }
                     }
                 }
+                Ok((out, (vinv, bpt)))
+            })
+            .collect();
+        let mut sums = vec![0.0; 3 * n];
+        let (mut vinv, mut bpt) = (Vec::new(), Vec::new());
+        for part in parts {
+            let (out, (vi, bp)) = part.map_err(|i| self.singular_point(i))?;
+            for (total, block) in sums.chunks_exact_mut(B).zip(&out) {
+                for a in 0..B {
+                    total[a] += block[a];
+                }
             }
-        });
-        let mut sums: Vec<f64> = sums.into_iter().flatten().collect();
+            vinv.extend(vi);
+            bpt.extend(bp);
+        }
         // Observed centres: weight on the first three parameters of their image (kept apart
         // from U's diagonal for the product below).
         let mut centre_weight = vec![0.0; n];
