@@ -292,7 +292,7 @@ impl Adjustment {
 
 struct Groups<'a> {
     info: &'a [GroupInfo],
-    offsets: Vec<usize>,
+    offsets: &'a [usize],
 }
 
 impl Groups<'_> {
@@ -505,7 +505,7 @@ impl<M: Model> Runner<'_, M> {
     fn groups(&self) -> Groups<'_> {
         Groups {
             info: &self.groups,
-            offsets: self.offsets.clone(),
+            offsets: &self.offsets,
         }
     }
 
@@ -1131,7 +1131,7 @@ mod tests {
         ];
         let g = Groups {
             info: &groups,
-            offsets: vec![0, 2, 4, 6],
+            offsets: &[0, 2, 4, 6],
         };
         let v = [1.0, 1.0, 2.0, 0.0, 30.0, 30.0];
         let p = [1.0, 0.5, 0.01];

@@ -77,8 +77,9 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
 
 impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
     /// The inexact step, or `None` when conjugate gradients did not reach the tolerance within
-    /// `inexact_max_cg` ([`INEXACT_MAX_CG`]) iterations, or the system is not positive definite at this damping:
-    /// the caller then forms the reduced system. Only for models without shared parameters.
+    /// `inexact_max_cg` ([`INEXACT_MAX_CG`]) iterations, or the system is not positive
+    /// definite at this damping: the caller then forms the reduced system. Only for models
+    /// without shared parameters.
     pub(super) fn inexact_corrections(
         &mut self,
         evals: &[Eval<B>],
