@@ -53,6 +53,29 @@ def test_continuous_tail_finds_the_same_planted_errors(standard_blocks):
             assert np.allclose(p[big], expect, rtol=1e-12, atol=0), (seed, cont)
 
 
+def test_inexact_reweighting_steps_on_projects_find_the_planted_errors(
+    standard_blocks, clean_block
+):
+    """Projects factorise every step by default; with reweighting_tolerance = 0.1 (the BAL and
+    COLMAP default, docs/method.md) the reweighting steps are inexact. That is a different path
+    through the weights, so a borderline group may end on the other side (seed 1: the exact
+    steps keep one false flag at u = 3.8, the inexact ones end at u = 1.2), but the errors
+    found, the false flags and sigma0 must be those of a sound Danish result."""
+    for seed, folder in [*standard_blocks.items(), ("clean", clean_block)]:
+        exact = krarup.adjust(folder)
+        inexact = krarup.adjust(folder, settings={"reweighting_tolerance": 0.1})
+        assert exact.timings["inexact_steps"] == 0, seed
+        assert inexact.timings["inexact_steps"] > 0, seed
+        assert inexact.status == "converged", seed
+        assert inexact.sigma0 == pytest.approx(exact.sigma0, rel=0.01), seed
+        if seed == "clean":
+            assert not inexact.gross.any()
+            continue
+        truth = truth_of(folder)
+        assert planted_many_rays(truth) <= flagged(inexact), seed
+        assert len(false_flags(inexact, truth)) <= 1, seed
+
+
 def test_soft_iteration_limit_gives_not_converged_with_every_result(standard_block, tmp_path):
     project = krarup.read_project(standard_block)
     full = krarup.adjust(project)

@@ -102,6 +102,8 @@ fn every_linear_solver_gives_the_same_adjustment() {
         let mut options = project.options.clone();
         options.set("linear_solver", solver).unwrap();
         options.set("cg_tolerance", "1e-12").unwrap();
+        // Every step solved exactly, so that only the linear solver differs.
+        options.set("reweighting_tolerance", "0").unwrap();
         adjust(project.block.clone(), &options, &mut |_| {}).unwrap()
     };
     let dense = run_with("dense");
