@@ -938,6 +938,18 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         inverse_spd3(&m).map(|inv| (inv, bp, diag))
     }
 
+    /// The corrections of every image from the solution `x` of the reduced system (zero for a
+    /// fixed image).
+    fn image_corrections(&self, x: &[f64]) -> Vec<[f64; B]> {
+        self.free
+            .iter()
+            .map(|f| match f {
+                Some(f) => std::array::from_fn(|a| x[*f as usize * B + a]),
+                None => [0.0; B],
+            })
+            .collect()
+    }
+
     fn singular_point(&self, i: usize) -> ModelFailure {
         ModelFailure {
             kind: Status::Singular,
@@ -1129,14 +1141,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             },
         };
         let t2 = Instant::now();
-        let dc: Vec<[f64; B]> = self
-            .free
-            .iter()
-            .map(|f| match f {
-                Some(f) => std::array::from_fn(|a| x[*f as usize * B + a]),
-                None => [0.0; B],
-            })
-            .collect();
+        let dc = self.image_corrections(&x);
         let dp: Vec<[f64; 3]> = (0..self.problem.points.len())
             .into_par_iter()
             .map(|i| {

@@ -277,14 +277,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             self.timings.schur += t0.elapsed().as_secs_f64();
             return Ok(None);
         }
-        let dc: Vec<[f64; B]> = self
-            .free
-            .iter()
-            .map(|f| match f {
-                Some(f) => std::array::from_fn(|a| x[*f as usize * B + a]),
-                None => [0.0; B],
-            })
-            .collect();
+        let dc = self.image_corrections(&x);
         // Points back-substituted; with them |J h|^2 in the weights, for the predicted decrease
         // 2 h^T g - h^T N h of the undamped model (for an exact step it equals the
         // h^T g + lambda h^T D h of the formed system).
