@@ -65,7 +65,9 @@ solver time / krarup time, cost = solver cost / krarup cost - 1 in %.
 Goals, printed as met / not met: krarup reaches Ceres's final cost within 0.1 % (krarup cost
 <= 1.001 x Ceres cost) in at most half Ceres's wall time with the same threads (against the
 faster of SPARSE_SCHUR and DENSE_SCHUR); krarup is at least 100 x faster than scipy; and the
-whole Danish schedule takes at most 1.5 x krarup's own least-squares time.
+whole Danish schedule takes at most 1.5 x krarup's own least-squares time (the fastest of its
+least-squares rows, which solve the same problem, so that one slow measurement cannot flatter
+the ratio).
 
 While krarup has no BAL reader (``hasattr(krarup, "read_bal")`` is False) its rows are shown
 as "n/a (krarup has no BAL reader yet)" and the peers still run.
@@ -874,7 +876,7 @@ def run_problem(prob: BalProblem, args, na: str | None, with_scipy: bool) -> dic
             rows = [*rows, ("scipy least_squares trf (1 thread)", scipy_row)]
         print_rows(f"{threads} thread{'s' if threads > 1 else ''}", rows, base)
         print_robust([("krarup danish", t["danish"]), *t["robust"]], base)
-        goals = goals_for(base, t["ceres"], scipy_row, t["danish"])
+        goals = goals_for(base, t["ls"], t["ceres"], scipy_row, t["danish"])
         print_goals(goals)
         record["threads"][str(threads)] = {
             "krarup_least_squares": dict(t["ls"]),
@@ -886,8 +888,10 @@ def run_problem(prob: BalProblem, args, na: str | None, with_scipy: bool) -> dic
     return record
 
 
-def goals_for(base: dict | None, ceres_rows, scipy_row: dict | None, danish: dict) -> dict:
-    """The three goals at one thread count (met: None when a side is missing)."""
+def goals_for(base: dict | None, ls_rows, ceres_rows, scipy_row: dict | None, danish: dict) -> dict:
+    """The three goals at one thread count (met: None when a side is missing). The Danish
+    goal is measured against the fastest of krarup's least-squares rows (auto, dense, sparse:
+    the same solve), so that one slow measurement of the least squares cannot flatter it."""
     ceres_ok = [r for _, r in ceres_rows if "cost" in r]
     fastest = min(ceres_ok, key=lambda r: r["solve_s"]) if ceres_ok else None
     goals = {}
@@ -916,11 +920,13 @@ def goals_for(base: dict | None, ceres_rows, scipy_row: dict | None, danish: dic
             "speedup": speedup,
             "speedup_to_krarup_cost": hit["seconds"] / base["solve_s"] if hit else None,
         }
-    if base is None or "cost" not in danish:
+    ls_ok = [(label, r) for label, r in ls_rows if "cost" in r]
+    if not ls_ok or "cost" not in danish:
         goals["danish"] = {"met": None}
     else:
-        ratio = danish["solve_s"] / base["solve_s"]
-        goals["danish"] = {"met": ratio <= GOAL_DANISH, "ratio": ratio}
+        label, ls_fastest = min(ls_ok, key=lambda lr: lr[1]["solve_s"])
+        ratio = danish["solve_s"] / ls_fastest["solve_s"]
+        goals["danish"] = {"met": ratio <= GOAL_DANISH, "ratio": ratio, "against": label}
     return goals
 
 
@@ -950,7 +956,11 @@ def print_goals(goals: dict) -> None:
             )
         print(f"  goal: krarup >= {GOAL_SCIPY:g} x faster than scipy: {verdict(g['met'])} ({text})")
     g = goals["danish"]
-    text = f"{g['ratio']:.2f}" if g["met"] is not None else "krarup missing"
+    text = (
+        f"{g['ratio']:.2f} against the fastest least-squares row, {g['against']}"
+        if g["met"] is not None
+        else "krarup missing"
+    )
     print(
         f"  goal: whole Danish schedule <= {GOAL_DANISH:g} x krarup's least-squares time: "
         f"{verdict(g['met'])} ({text})"
