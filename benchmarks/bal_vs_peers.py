@@ -473,13 +473,28 @@ def bal_from_colmap(rec, ids: list[int], n_cam: int) -> tuple[np.ndarray, np.nda
 
 def ceres_problem(prob: BalProblem, loss: str, scale: float):
     """Reconstruction, point ids, adjuster (keeps the problem alive) and pyceres problem."""
-    import pycolmap
 
     rec, ids = colmap_reconstruction(prob)
+    # focal length and k1, k2 free; BAL has no principal point (held at 0); nothing held for
+    # the gauge, as in BAL
+    image_ids = range(1, len(prob.cameras) + 1)
+    adjuster = ceres_adjuster(rec, image_ids, (True, False, True), loss, scale, "UNSPECIFIED")
+    return rec, ids, adjuster, adjuster.problem
+
+
+def ceres_adjuster(rec, image_ids, refine: tuple, loss: str, scale: float, gauge: str):
+    """pycolmap's default Ceres bundle adjuster for ``rec``: points and poses of ``image_ids``
+    free, the intrinsics as ``refine`` = (focal length, principal point, extra parameters)
+    says, a ``loss`` at ``scale``, the ``gauge`` (a BundleAdjustmentGauge name) held (also used
+    by colmap_vs_peers.py)."""
+    import pycolmap
+
     options = pycolmap.BundleAdjustmentOptions()
-    options.refine_focal_length = True
-    options.refine_extra_params = True  # k1, k2
-    options.refine_principal_point = False  # BAL has none: held at 0
+    (
+        options.refine_focal_length,
+        options.refine_principal_point,
+        options.refine_extra_params,
+    ) = refine
     options.refine_points3D = True
     options.refine_rig_from_world = True
     options.min_track_length = 0
@@ -487,11 +502,10 @@ def ceres_problem(prob: BalProblem, loss: str, scale: float):
     options.ceres.loss_function_type = getattr(pycolmap.LossFunctionType, loss.upper())
     options.ceres.loss_function_scale = scale
     config = pycolmap.BundleAdjustmentConfig()
-    for i in range(len(prob.cameras)):
-        config.add_image(i + 1)
-    config.fix_gauge(pycolmap.BundleAdjustmentGauge.UNSPECIFIED)  # nothing held, as in BAL
-    adjuster = pycolmap.create_default_ceres_bundle_adjuster(options, config, rec)
-    return rec, ids, adjuster, adjuster.problem
+    for image_id in image_ids:
+        config.add_image(image_id)
+    config.fix_gauge(getattr(pycolmap.BundleAdjustmentGauge, gauge))
+    return pycolmap.create_default_ceres_bundle_adjuster(options, config, rec)
 
 
 def time_ceres(problem, linear_solver: str, threads: int):

@@ -56,6 +56,7 @@ from bal_vs_peers import (
     GOAL_TIME,
     REJECT_FACTOR,
     ROBUST_LOSSES,
+    ceres_adjuster,
     child_peak_mib,
     in_child,
     time_ceres,
@@ -145,23 +146,7 @@ def run_ceres(
     for _ in range(repeat):  # a solve changes the reconstruction: rebuild for every run
         start = time.perf_counter()
         rec = pycolmap.Reconstruction(path)
-        options = pycolmap.BundleAdjustmentOptions()
-        (
-            options.refine_focal_length,
-            options.refine_principal_point,
-            options.refine_extra_params,
-        ) = refine
-        options.refine_points3D = True
-        options.refine_rig_from_world = True
-        options.min_track_length = 0
-        options.print_summary = False
-        options.ceres.loss_function_type = getattr(pycolmap.LossFunctionType, loss.upper())
-        options.ceres.loss_function_scale = scale
-        config = pycolmap.BundleAdjustmentConfig()
-        for image_id in rec.reg_image_ids():
-            config.add_image(image_id)
-        config.fix_gauge(getattr(pycolmap.BundleAdjustmentGauge, gauge))
-        adjuster = pycolmap.create_default_ceres_bundle_adjuster(options, config, rec)
+        adjuster = ceres_adjuster(rec, rec.reg_image_ids(), refine, loss, scale, gauge)
         setup_s = min(setup_s, time.perf_counter() - start)
         summary, seconds, mib, memory_method = time_ceres(adjuster.problem, solver, threads)
         best, peak = min(best, seconds), max(peak, mib)

@@ -549,7 +549,6 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 &block_of_pair,
                 &point_slots,
                 &order,
-                |s| free[image_of_slot(s)],
             )
         });
         let mut diagonal_block = vec![false; rows.len()];
@@ -887,7 +886,6 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         images + control + centres + priors
     }
 
-    /// One linear solve with Marquardt damping `lambda` (0: Gauss-Newton).
     /// Point `i`'s V^-1 (damped), right-hand side b_p and undamped diagonal of V; `None`
     /// when V is singular.
     #[inline]
@@ -986,6 +984,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         Ok((vinv, bpt, vdiag))
     }
 
+    /// One linear solve with Marquardt damping `lambda` (0: Gauss-Newton).
     fn solve_corrections(
         &mut self,
         evals: &[Eval<B>],
@@ -1030,6 +1029,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             evals,
             weights,
             slot_obs: &self.slot_obs,
+            slot_free: &self.slot_free,
             wy: &wy,
             pair_slots: &self.pair_slots,
             lambda,
@@ -1228,6 +1228,7 @@ struct BlockKernel<'a, const B: usize> {
     evals: &'a [Eval<B>],
     weights: &'a [f64],
     slot_obs: &'a [u32],
+    slot_free: &'a [u32],
     wy: &'a [([[f64; B]; 3], [[f64; 3]; B])],
     pair_slots: &'a [(u32, u32)],
     lambda: f64,
@@ -1283,7 +1284,7 @@ impl<const B: usize> BlockKernel<'_, B> {
             }
         }
         for s in s0..s1 {
-            let f = pm.slot_free[s];
+            let f = self.slot_free[s];
             if f != u32::MAX {
                 self.add_gradient(
                     s,
@@ -1365,8 +1366,6 @@ struct PointMajor {
     pairs: Vec<(u32, u32, u32)>,
     /// Each chunk's pair range and slot range.
     chunks: Vec<(usize, usize, usize, usize)>,
-    /// Reduced-system index of each slot's image (`u32::MAX`: fixed image).
-    slot_free: Vec<u32>,
     /// Point of each slot.
     slot_point: Vec<u32>,
     n_blocks: usize,
@@ -1383,7 +1382,6 @@ impl PointMajor {
         block_of_pair: &[usize],
         point_slots: &[(usize, usize)],
         order: &[u32],
-        free_of_slot: impl Fn(usize) -> Option<u32>,
     ) -> PointMajor {
         // `pairs` come in slot order already.
         let sorted: Vec<(u32, u32, u32)> = pairs
@@ -1416,9 +1414,6 @@ impl PointMajor {
         PointMajor {
             pairs: sorted,
             chunks,
-            slot_free: (0..n_slots)
-                .map(|s| free_of_slot(s).unwrap_or(u32::MAX))
-                .collect(),
             slot_point,
             n_blocks,
         }
@@ -1636,11 +1631,8 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         let mut trial = vec![0.0; residuals.len()];
         for attempt in 0..=self.max_retries {
             // The first try of a reweighting step may be inexact; a retry forms the system.
-            let inexact = if attempt == 0
-                && self.step_tolerance > 0.0
-                && self.n_shared == 0
-                && self.solver.has_kept()
-            {
+            // A factorisation is kept only without shared parameters (see `new`).
+            let inexact = if attempt == 0 && self.step_tolerance > 0.0 && self.solver.has_kept() {
                 self.inexact_corrections(evals, weights, residuals, lambda)?
             } else {
                 None
