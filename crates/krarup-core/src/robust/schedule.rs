@@ -295,10 +295,14 @@ struct Groups<'a> {
     offsets: &'a [usize],
 }
 
+/// Groups per chunk of a parallel sum over groups: the chunks, and so the sum, do not depend on
+/// the threads.
+const SUM_CHUNK: usize = 4096;
+
 impl Groups<'_> {
     fn r(&self, v: &[f64]) -> Vec<f64> {
         self.info
-            .iter()
+            .par_iter()
             .enumerate()
             .map(|(g, info)| {
                 let comps = &v[self.offsets[g]..self.offsets[g + 1]];
@@ -312,7 +316,7 @@ impl Groups<'_> {
     }
 
     fn count_below(p: &[f64], bound: f64) -> usize {
-        p.iter().filter(|&&x| x < bound).count()
+        p.par_iter().filter(|&&x| x < bound).count()
     }
 
     /// sigma0 of SPEC.md section 4 and the redundancy; `weighted` includes p in the sum.
@@ -324,18 +328,30 @@ impl Groups<'_> {
         weighted: bool,
         free: usize,
     ) -> (f64, i64) {
-        let mut sum = 0.0;
-        let mut n = 0usize;
-        for (g, info) in self.info.iter().enumerate() {
-            if p[g] < opts.sigma0_min_weight {
-                continue;
-            }
-            let comps = &v[self.offsets[g]..self.offsets[g + 1]];
-            let ss: f64 = comps.iter().map(|x| x * x).sum();
-            let w = if weighted { p[g] } else { 1.0 };
-            sum += info.ap * w * ss;
-            n += info.components;
-        }
+        // Partial sums over fixed chunks of groups, added in order.
+        let partial: Vec<(f64, usize)> = self
+            .info
+            .par_chunks(SUM_CHUNK)
+            .enumerate()
+            .map(|(c, chunk)| {
+                let (mut sum, mut n) = (0.0, 0usize);
+                for (k, info) in chunk.iter().enumerate() {
+                    let g = c * SUM_CHUNK + k;
+                    if p[g] < opts.sigma0_min_weight {
+                        continue;
+                    }
+                    let comps = &v[self.offsets[g]..self.offsets[g + 1]];
+                    let ss: f64 = comps.iter().map(|x| x * x).sum();
+                    let w = if weighted { p[g] } else { 1.0 };
+                    sum += info.ap * w * ss;
+                    n += info.components;
+                }
+                (sum, n)
+            })
+            .collect();
+        let (sum, n) = partial
+            .iter()
+            .fold((0.0, 0usize), |(s, n), &(ps, pn)| (s + ps, n + pn));
         let redundancy = n as i64 - free as i64;
         let sigma0 = if redundancy > 0 {
             (sum / redundancy as f64).sqrt()
@@ -535,7 +551,7 @@ impl<M: Model> Runner<'_, M> {
         );
         let weights: Vec<f64> = self
             .groups
-            .iter()
+            .par_iter()
             .zip(p)
             .map(|(g, &pg)| g.ap * pg.clamp(floor, ceiling))
             .collect();

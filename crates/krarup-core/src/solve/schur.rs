@@ -306,6 +306,9 @@ pub struct SchurModel<const B: usize, P: Projector<B>> {
     slot_obs: Vec<u32>,
     /// Slots of each point (contiguous).
     point_slots: Vec<(usize, usize)>,
+    /// The points in slot order: the slots of `point_order[q]` follow those of
+    /// `point_order[q - 1]`.
+    point_order: Vec<u32>,
     /// Reduced-system index of each slot's image (`u32::MAX`: fixed image).
     slot_free: Vec<u32>,
     /// Slots of each free image.
@@ -622,6 +625,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             free,
             slot_obs,
             point_slots,
+            point_order: order,
             image_slots,
             point_control,
             control_offsets,

@@ -6,6 +6,10 @@
 //! to a relative residual `step_tolerance`, preconditioned by the factorisation of the last
 //! reduced system that was formed. The gradient is exact, so a converged estimate is the exact
 //! solution for its weights; the points are back-substituted exactly.
+//!
+//! Passes over the observations bound the cost: one for the right-hand side, one per
+//! iteration; the points' corrections are summed along the iterations from what each product
+//! computes anyway, so the back-substitution needs no pass of its own.
 
 use rayon::prelude::*;
 
@@ -21,30 +25,14 @@ pub const INEXACT_MAX_CG: usize = 8;
 
 /// Points per chunk of the sums over points: fixed by the problem alone (at most 64 chunks),
 /// so that the sums, added in chunk order, do not depend on the threads.
-fn point_chunks(n_points: usize) -> Vec<(usize, usize)> {
-    let size = n_points.div_ceil(64).max(512);
-    (0..n_points.div_ceil(size))
-        .map(|c| (c * size, ((c + 1) * size).min(n_points)))
-        .collect()
+fn chunk_size(n_points: usize) -> usize {
+    n_points.div_ceil(64).max(512)
 }
 
-/// The sum over chunks of what `add` adds to `len` zeroed blocks, chunks in parallel, their
-/// partial sums added in chunk order.
-fn chunked_sum<const B: usize>(
-    chunks: &[(usize, usize)],
-    len: usize,
-    add: impl Fn((usize, usize), &mut [[f64; B]]) + Sync,
-) -> Vec<[f64; B]> {
-    let parts: Vec<Vec<[f64; B]>> = chunks
-        .par_iter()
-        .map(|&c| {
-            let mut part = vec![[0.0; B]; len];
-            add(c, &mut part);
-            part
-        })
-        .collect();
+/// The blocks of `parts` added in order.
+fn add_in_order<const B: usize>(parts: &[Vec<[f64; B]>], len: usize) -> Vec<[f64; B]> {
     let mut total = vec![[0.0; B]; len];
-    for part in &parts {
+    for part in parts {
         for (t, p) in total.iter_mut().zip(part) {
             for a in 0..B {
                 t[a] += p[a];
@@ -52,6 +40,25 @@ fn chunked_sum<const B: usize>(
         }
     }
     total
+}
+
+/// What the first pass leaves for the conjugate gradients. Per-point arrays are in slot order
+/// (`point_order`), in chunks of [`chunk_size`].
+struct InexactStart<const B: usize> {
+    slot_weight: Vec<f64>,
+    /// V^-1 (damped), b_p, V^-1 b_p and the undamped diagonal of V of each point.
+    vinv: Vec<[f64; 9]>,
+    bpt: Vec<[f64; 3]>,
+    zb: Vec<[f64; 3]>,
+    vdiag: Vec<[f64; 3]>,
+    /// Per reduced unknown: the gradient, the reduced right-hand side, the diagonal of U
+    /// (undamped, centres included) and the weight of an observed centre.
+    gradient: Vec<f64>,
+    rhs: Vec<f64>,
+    diag_u: Vec<f64>,
+    centre_weight: Vec<f64>,
+    /// Reduced unknowns held fixed (rows of the identity).
+    held: Vec<usize>,
 }
 
 /// Jc x for one slot.
@@ -76,52 +83,54 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
 }
 
 impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
-    /// The inexact step, or `None` when conjugate gradients did not reach the tolerance within
-    /// `inexact_max_cg` ([`INEXACT_MAX_CG`]) iterations, or the system is not positive
-    /// definite at this damping: the caller then forms the reduced system. Only for models
-    /// without shared parameters.
-    pub(super) fn inexact_corrections(
-        &mut self,
+    /// The first pass of an inexact step, over the Jacobians `evals`: each point's block and
+    /// the reduced right-hand side. Fails on a singular point.
+    fn inexact_start(
+        &self,
         evals: &[Eval<B>],
         weights: &[f64],
         v: &[f64],
         lambda: f64,
-    ) -> Result<Option<LinearStep<B>>, ModelFailure> {
-        let t0 = Instant::now();
+    ) -> Result<InexactStart<B>, ModelFailure> {
         let n_free = self.solver.pattern().n;
         let n = n_free * B;
+        let n_points = self.problem.points.len();
+        let size = chunk_size(n_points);
         let slot_weight: Vec<f64> = self
             .slot_obs
             .par_iter()
             .map(|&k| weights[k as usize])
             .collect();
+        let mut vinv = vec![[0.0; 9]; n_points];
+        let mut bpt = vec![[0.0; 3]; n_points];
+        let mut zb = vec![[0.0; 3]; n_points];
+        let mut vdiag = vec![[0.0; 3]; n_points];
         let slot_free = &self.slot_free;
-        let chunks = point_chunks(self.problem.points.len());
-        // One pass, chunk by chunk: each point's block (V^-1 and b_p), and per free image the
-        // gradient g, the reduced right-hand side and the diagonal of U from the image
-        // observations, as [g | rhs | diag] of n_free blocks each.
-        type PointPart = (Vec<[f64; 9]>, Vec<[f64; 3]>);
-        let parts: Vec<Result<(Vec<[f64; B]>, PointPart), usize>> = chunks
-            .par_iter()
-            .map(|&(i0, i1)| {
+        // Per chunk: [g | rhs | diag] of n_free blocks each, from the image observations.
+        let parts: Vec<Result<Vec<[f64; B]>, usize>> = self
+            .point_order
+            .par_chunks(size)
+            .zip(vinv.par_chunks_mut(size))
+            .zip(bpt.par_chunks_mut(size))
+            .zip(zb.par_chunks_mut(size))
+            .zip(vdiag.par_chunks_mut(size))
+            .map(|((((order, vinv), bpt), zb), vdiag)| {
                 let mut out = vec![[0.0; B]; 3 * n_free];
                 let (g, rest) = out.split_at_mut(n_free);
                 let (r, d) = rest.split_at_mut(n_free);
-                let (mut vinv, mut bpt) = (Vec::with_capacity(i1 - i0), Vec::new());
-                bpt.reserve(i1 - i0);
-                for i in i0..i1 {
-                    let (vi, bp, _) = self.point_block(i, evals, weights, v, lambda).ok_or(i)?;
-                    let zb = times3(&vi, &bp);
-                    vinv.push(vi);
-                    bpt.push(bp);
+                for (q, &i) in order.iter().enumerate() {
+                    let i = i as usize;
+                    let (vi, bp, diag) = self.point_block(i, evals, weights, v, lambda).ok_or(i)?;
+                    let z = times3(&vi, &bp);
+                    (vinv[q], bpt[q], zb[q], vdiag[q]) = (vi, bp, z, diag);
                     let (s0, s1) = self.point_slots[i];
-                    for s in s0..s1 {
+                    for (s, e) in (s0..s1).zip(&evals[s0..s1]) {
                         let f = slot_free[s];
                         if f == u32::MAX {
                             continue;
                         }
-                        let (e, w) = (&evals[s], slot_weight[s]);
-                        let jpz = jp_times(e, &zb);
+                        let w = slot_weight[s];
+                        let jpz = jp_times(e, &z);
                         let t = [e.v[0] - jpz[0], e.v[1] - jpz[1]];
                         let f = f as usize;
                         let (g, r, d) = (&mut g[f], &mut r[f], &mut d[f]);
@@ -133,23 +142,17 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                         }
                     }
                 }
-                Ok((out, (vinv, bpt)))
+                Ok(out)
             })
             .collect();
-        let mut sums = vec![0.0; 3 * n];
-        let (mut vinv, mut bpt) = (Vec::new(), Vec::new());
-        for part in parts {
-            let (out, (vi, bp)) = part.map_err(|i| self.singular_point(i))?;
-            for (total, block) in sums.chunks_exact_mut(B).zip(&out) {
-                for a in 0..B {
-                    total[a] += block[a];
-                }
-            }
-            vinv.extend(vi);
-            bpt.extend(bp);
-        }
+        let parts = parts
+            .into_iter()
+            .collect::<Result<Vec<_>, usize>>()
+            .map_err(|i| self.singular_point(i))?;
+        let total = add_in_order(&parts, 3 * n_free);
+        let mut sums: Vec<f64> = total.iter().flatten().copied().collect();
         // Observed centres: weight on the first three parameters of their image (kept apart
-        // from U's diagonal for the product below).
+        // from U's diagonal for the product).
         let mut centre_weight = vec![0.0; n];
         for (k, c) in self.problem.centres.iter().enumerate() {
             let Some(f) = self.free[c.image as usize] else {
@@ -173,15 +176,59 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             sums[at] = 0.0;
             sums[n + at] = 0.0;
         }
-        let gradient = sums[..n].to_vec();
-        let rhs = sums[n..2 * n].to_vec();
+        let diag_u = (0..n).map(|k| sums[2 * n + k] + centre_weight[k]).collect();
+        Ok(InexactStart {
+            slot_weight,
+            vinv,
+            bpt,
+            zb,
+            vdiag,
+            gradient: sums[..n].to_vec(),
+            rhs: sums[n..2 * n].to_vec(),
+            diag_u,
+            centre_weight,
+            held,
+        })
+    }
+
+    /// The inexact step, or `None` when conjugate gradients did not reach the tolerance within
+    /// `inexact_max_cg` ([`INEXACT_MAX_CG`]) iterations, or the system is not positive
+    /// definite at this damping: the caller then forms the reduced system. Only for models
+    /// without shared parameters.
+    pub(super) fn inexact_corrections(
+        &mut self,
+        evals: &[Eval<B>],
+        weights: &[f64],
+        v: &[f64],
+        lambda: f64,
+    ) -> Result<Option<LinearStep<B>>, ModelFailure> {
+        let t0 = Instant::now();
+        let start = self.inexact_start(evals, weights, v, lambda)?;
+        let n_free = self.solver.pattern().n;
+        let n = n_free * B;
+        let n_points = self.problem.points.len();
+        let size = chunk_size(n_points);
+        let InexactStart {
+            slot_weight,
+            vinv,
+            bpt,
+            zb,
+            vdiag,
+            gradient,
+            rhs,
+            diag_u,
+            centre_weight,
+            held,
+        } = start;
+        let slot_free = &self.slot_free;
         // The diagonal of the product: damping of U and the centres.
         let diagonal: Vec<f64> = (0..n)
-            .map(|k| lambda * (sums[2 * n + k] + centre_weight[k]) + centre_weight[k])
+            .map(|k| lambda * diag_u[k] + centre_weight[k])
             .collect();
         // y = S x, with S = U + damping - W V^-1 W^T (held parameters: rows of the identity),
-        // point by point: W^T x, V^-1, then W back, in one pass over the slots.
-        let product = |x: &[f64], y: &mut [f64]| {
+        // point by point: W^T x, V^-1, then W back, in one pass over the slots. Each point's
+        // V^-1 W^T x goes to `zx`, for the back-substitution.
+        let product = |x: &[f64], y: &mut [f64], zx: &mut [[f64; 3]]| {
             let mut xb: Vec<[f64; B]> = x
                 .chunks_exact(B)
                 .map(|c| std::array::from_fn(|a| c[a]))
@@ -189,41 +236,51 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             for &at in &held {
                 xb[at / B][at % B] = 0.0;
             }
-            let sum = chunked_sum::<B>(&chunks, n_free, |(i0, i1), out| {
-                let mut jx = Vec::new();
-                for i in i0..i1 {
-                    let (s0, s1) = self.point_slots[i];
-                    jx.clear();
-                    let mut u = [0.0; 3];
-                    for s in s0..s1 {
-                        let f = slot_free[s];
-                        let (e, w) = (&evals[s], slot_weight[s]);
-                        let t = if f == u32::MAX {
-                            [0.0; 2]
-                        } else {
-                            jc_times(e, &xb[f as usize])
-                        };
-                        for (c, uc) in u.iter_mut().enumerate() {
-                            *uc += w * (e.jp[0][c] * t[0] + e.jp[1][c] * t[1]);
+            let parts: Vec<Vec<[f64; B]>> = self
+                .point_order
+                .par_chunks(size)
+                .zip(vinv.par_chunks(size))
+                .zip(zx.par_chunks_mut(size))
+                .map(|((order, vinv), zx)| {
+                    let mut out = vec![[0.0; B]; n_free];
+                    let mut jx = Vec::new();
+                    for (q, &i) in order.iter().enumerate() {
+                        let (s0, s1) = self.point_slots[i as usize];
+                        jx.clear();
+                        let mut u = [0.0; 3];
+                        for s in s0..s1 {
+                            let f = slot_free[s];
+                            let (e, w) = (&evals[s], slot_weight[s]);
+                            let t = if f == u32::MAX {
+                                [0.0; 2]
+                            } else {
+                                jc_times(e, &xb[f as usize])
+                            };
+                            for (c, uc) in u.iter_mut().enumerate() {
+                                *uc += w * (e.jp[0][c] * t[0] + e.jp[1][c] * t[1]);
+                            }
+                            jx.push(t);
                         }
-                        jx.push(t);
+                        let z = times3(&vinv[q], &u);
+                        zx[q] = z;
+                        for (s, t) in (s0..s1).zip(&jx) {
+                            let f = slot_free[s];
+                            if f == u32::MAX {
+                                continue;
+                            }
+                            let (e, w) = (&evals[s], slot_weight[s]);
+                            let jz = jp_times(e, &z);
+                            let d = [w * (t[0] - jz[0]), w * (t[1] - jz[1])];
+                            let o = &mut out[f as usize];
+                            for a in 0..B {
+                                o[a] += e.jc[0][a] * d[0] + e.jc[1][a] * d[1];
+                            }
+                        }
                     }
-                    let z = times3(&vinv[i], &u);
-                    for (s, t) in (s0..s1).zip(&jx) {
-                        let f = slot_free[s];
-                        if f == u32::MAX {
-                            continue;
-                        }
-                        let (e, w) = (&evals[s], slot_weight[s]);
-                        let jz = jp_times(e, &z);
-                        let d = [w * (t[0] - jz[0]), w * (t[1] - jz[1])];
-                        let o = &mut out[f as usize];
-                        for a in 0..B {
-                            o[a] += e.jc[0][a] * d[0] + e.jc[1][a] * d[1];
-                        }
-                    }
-                }
-            });
+                    out
+                })
+                .collect();
+            let sum = add_in_order(&parts, n_free);
             for (k, yk) in y.iter_mut().enumerate() {
                 *yk = sum[k / B][k % B] + diagonal[k] * xb[k / B][k % B];
             }
@@ -233,7 +290,10 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         };
         // Conjugate gradients from zero, preconditioned by the kept factorisation; the residual
         // is measured in the norm of the preconditioner (independent of parameter scales).
+        // Along with x, each point's V^-1 W^T x is summed from the products' V^-1 W^T p.
         let mut x = vec![0.0; n];
+        let mut wx = vec![[0.0; 3]; n_points];
+        let mut zp = vec![[0.0; 3]; n_points];
         let mut r = rhs;
         let mut z = r.clone();
         if !self.solver.solve_kept(&mut z) {
@@ -249,7 +309,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         let mut reached = rz0 == 0.0;
         while !reached && iterations < self.inexact_max_cg {
             iterations += 1;
-            product(&p, &mut q);
+            product(&p, &mut q, &mut zp);
             let pq = dot(&p, &q);
             if !(pq > 0.0) {
                 break;
@@ -259,6 +319,11 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 x[i] += alpha * p[i];
                 r[i] -= alpha * q[i];
             }
+            wx.par_iter_mut().zip(&zp).for_each(|(w, z)| {
+                for c in 0..3 {
+                    w[c] += alpha * z[c];
+                }
+            });
             z.copy_from_slice(&r);
             self.solver.solve_kept(&mut z);
             let rz_new = dot(&r, &z);
@@ -277,71 +342,38 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             self.timings.schur += t0.elapsed().as_secs_f64();
             return Ok(None);
         }
-        let dc = self.image_corrections(&x);
-        // Points back-substituted; with them |J h|^2 in the weights, for the predicted decrease
-        // 2 h^T g - h^T N h of the undamped model (for an exact step it equals the
-        // h^T g + lambda h^T D h of the formed system).
-        let n_obs = self.problem.observations.len();
-        let free_of_slot = |s: usize| (slot_free[s] != u32::MAX).then_some(slot_free[s]);
-        let xf: Vec<[f64; B]> = x
-            .chunks_exact(B)
-            .map(|c| std::array::from_fn(|a| c[a]))
-            .collect();
-        let per_point: Vec<([f64; 3], f64)> = (0..bpt.len())
-            .into_par_iter()
-            .map(|i| {
-                if !self.active[i] {
-                    return ([0.0; 3], 0.0);
-                }
-                let (s0, s1) = self.point_slots[i];
-                let mut r = bpt[i];
-                for s in s0..s1 {
-                    if let Some(f) = free_of_slot(s) {
-                        let (e, w) = (&evals[s], slot_weight[s]);
-                        let t = jc_times(e, &xf[f as usize]);
-                        for (c, rc) in r.iter_mut().enumerate() {
-                            *rc -= w * (e.jp[0][c] * t[0] + e.jp[1][c] * t[1]);
-                        }
-                    }
-                }
-                let dp = times3(&vinv[i], &r);
-                let mut quadratic = 0.0;
-                for s in s0..s1 {
-                    let (e, w) = (&evals[s], slot_weight[s]);
-                    let mut t = jp_times(e, &dp);
-                    if let Some(f) = free_of_slot(s) {
-                        let jx = jc_times(e, &xf[f as usize]);
-                        t = [t[0] + jx[0], t[1] + jx[1]];
-                    }
-                    quadratic += w * (t[0] * t[0] + t[1] * t[1]);
-                }
-                for &cg in self.point_control.get(i) {
-                    let c = &self.problem.control[cg as usize];
-                    let w = weights[n_obs + cg as usize];
-                    quadratic += if c.z {
-                        w * dp[2] * dp[2]
-                    } else {
-                        w * (dp[0] * dp[0] + dp[1] * dp[1])
-                    };
-                }
-                (dp, quadratic)
-            })
+        // The points: dp = V^-1 (b_p - W^T x). The predicted decrease of the undamped model,
+        // 2 h^T g - h^T N h, from the damped system's rows: they give N_d h = (g - r, b_p), r
+        // the reduced system's residual, so that 2 h^T g - h^T N h = h_c^T (g + r) + h_p^T b_p
+        // + lambda h^T D h, D the diagonal damped (r is orthogonal to x in conjugate gradients,
+        // so the term vanishes but for round-off).
+        let dp_ordered: Vec<[f64; 3]> = zb
+            .par_iter()
+            .zip(&wx)
+            .map(|(b, w)| [b[0] - w[0], b[1] - w[1], b[2] - w[2]])
             .collect();
         let mut predicted = 0.0;
-        for (i, (dp, quadratic)) in per_point.iter().enumerate() {
-            predicted += 2.0 * (dp[0] * bpt[i][0] + dp[1] * bpt[i][1] + dp[2] * bpt[i][2]);
-            predicted -= quadratic;
+        for (q, d) in dp_ordered.iter().enumerate() {
+            for c in 0..3 {
+                predicted += d[c] * bpt[q][c] + lambda * vdiag[q][c] * d[c] * d[c];
+            }
         }
         for k in 0..n {
-            predicted += 2.0 * gradient[k] * x[k] - centre_weight[k] * x[k] * x[k];
+            predicted += x[k] * (gradient[k] + r[k]) + lambda * diag_u[k] * x[k] * x[k];
+        }
+        let mut dp = vec![[0.0; 3]; n_points];
+        let mut vinv_by_point = vec![[0.0; 9]; n_points];
+        for (q, &i) in self.point_order.iter().enumerate() {
+            dp[i as usize] = dp_ordered[q];
+            vinv_by_point[i as usize] = vinv[q];
         }
         self.timings.schur += t0.elapsed().as_secs_f64();
         self.timings.solves += 1;
         self.timings.inexact_steps += 1;
-        self.vinv_buffer = vinv;
+        self.vinv_buffer = vinv_by_point;
         Ok(Some(LinearStep {
-            dc,
-            dp: per_point.into_iter().map(|(dp, _)| dp).collect(),
+            dc: self.image_corrections(&x),
+            dp,
             dg: Vec::new(),
             predicted,
             image_damping: lambda,
@@ -352,7 +384,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
 #[cfg(test)]
 mod tests {
     use super::super::tests::small_bal;
-    use super::super::{CentreObservation, PointControl, SchurModel, StepRule};
+    use super::super::{CentreObservation, PointControl, Projector, SchurModel, StepRule};
     use crate::robust::{Model, Options};
     use crate::solve::BalProjector;
 
@@ -444,6 +476,97 @@ mod tests {
                 assert_eq!(inexact.dc[3], [0.0; 9]);
                 assert_eq!((inexact.dc[0][2], inexact.dc[1][6]), (0.0, 0.0));
             }
+        }
+    }
+
+    /// The decrease of the weighted sum of squares that the linearisation predicts for the
+    /// corrections `h`: sum of w (|v|^2 - |v - J h|^2) over every group.
+    fn linear_decrease(
+        m: &SchurModel<9, BalProjector>,
+        weights: &[f64],
+        v: &[f64],
+        dc: &[[f64; 9]],
+        dp: &[[f64; 3]],
+    ) -> f64 {
+        let change = |w: f64, v: &[f64], jh: &[f64]| -> f64 {
+            v.iter()
+                .zip(jh)
+                .map(|(a, b)| w * (a * a - (a - b) * (a - b)))
+                .sum()
+        };
+        let p = &m.problem;
+        let mut total = 0.0;
+        for (k, o) in p.observations.iter().enumerate() {
+            let (image, point) = (o.image as usize, o.point as usize);
+            let (_, jc, jp) =
+                m.projector
+                    .project_with_jacobians(image, &p.params[image], &p.points[point]);
+            let jh: Vec<f64> = (0..2)
+                .map(|r| {
+                    (0..9).map(|a| jc[r][a] * dc[image][a]).sum::<f64>()
+                        + (0..3).map(|a| jp[r][a] * dp[point][a]).sum::<f64>()
+                })
+                .collect();
+            total += change(weights[k], &v[2 * k..2 * k + 2], &jh);
+        }
+        let n_obs = p.observations.len();
+        for (k, (c, &at)) in p.control.iter().zip(&m.control_offsets).enumerate() {
+            let d = &dp[c.point as usize];
+            let w = weights[n_obs + k];
+            total += if c.z {
+                change(w, &v[at..at + 1], &d[2..3])
+            } else {
+                change(w, &v[at..at + 2], &d[..2])
+            };
+        }
+        for (k, c) in p.centres.iter().enumerate() {
+            let at = m.centre_offset + 3 * k;
+            let w = weights[m.centre_group(k)];
+            total += change(w, &v[at..at + 3], &dc[c.image as usize][..3]);
+        }
+        total
+    }
+
+    #[test]
+    fn an_unfinished_inexact_step_predicts_the_decrease_of_its_own_corrections() {
+        for extras in [false, true] {
+            let mut m = model(extras);
+            let n_components: usize = m.groups().iter().map(|g| g.components).sum();
+            let mut v = vec![0.0; n_components];
+            m.residuals(&mut v);
+            let evals = m.evaluate_slots(&m.problem.params, &m.problem.points);
+            let shared = m.evaluate_shared(&m.problem.params, &m.problem.points);
+            let n = m.groups().len();
+            let ones = vec![1.0; n];
+            m.solve_corrections(&evals, &shared, &ones, &v, 0.1)
+                .unwrap();
+            let weights: Vec<f64> = (0..n).map(|k| 0.2 + (k % 7) as f64 * 0.3).collect();
+            // Damped or not, the predicted decrease is that of the linearisation itself.
+            let lambda = 1e-3;
+            m.step_tolerance = 0.9;
+            m.inexact_max_cg = 1;
+            let step = m
+                .inexact_corrections(&evals, &weights, &v, lambda)
+                .unwrap()
+                .expect("one iteration reaches a loose tolerance");
+            let direct = linear_decrease(&m, &weights, &v, &step.dc, &step.dp);
+            assert!(direct > 0.0, "extras {extras}: {direct}");
+            assert!(
+                (step.predicted - direct).abs() <= 1e-9 * direct,
+                "extras {extras}: predicted {} vs {direct}",
+                step.predicted
+            );
+            // Far from the exact step: the residual of the reduced system counts.
+            m.step_tolerance = 1e-15;
+            m.inexact_max_cg = 200;
+            let exact = m
+                .inexact_corrections(&evals, &weights, &v, lambda)
+                .unwrap()
+                .unwrap();
+            assert!(
+                (exact.predicted - step.predicted).abs() > 1e-6 * exact.predicted,
+                "extras {extras}: one iteration gave the exact step"
+            );
         }
     }
 
