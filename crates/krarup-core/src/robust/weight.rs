@@ -29,7 +29,15 @@ impl WeightFunction {
         if u < self.u_one {
             1.0
         } else if u <= self.u_poly || self.continuous_tail {
-            (-self.exp_coefficient * (self.k * u).powf(self.a)).exp()
+            let ku = self.k * u;
+            // A whole exponent (the soft phase's 6) by multiplications: powf costs an exp and
+            // a log per group, every iteration.
+            let power = if self.a == self.a.trunc() && self.a.abs() <= 32.0 {
+                ku.powi(self.a as i32)
+            } else {
+                ku.powf(self.a)
+            };
+            (-self.exp_coefficient * power).exp()
         } else {
             self.poly_coefficient / u.powi(4)
         }
