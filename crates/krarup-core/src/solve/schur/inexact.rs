@@ -423,17 +423,33 @@ mod tests {
         .unwrap()
     }
 
+    /// The model of `model(extras)` with its residuals, Jacobians and uneven weights.
+    #[allow(clippy::type_complexity)]
+    fn linearised(
+        extras: bool,
+    ) -> (
+        SchurModel<9, BalProjector>,
+        Vec<f64>,
+        Vec<super::Eval<9>>,
+        Vec<super::super::SharedJacobian>,
+        Vec<f64>,
+    ) {
+        let m = model(extras);
+        let n_components: usize = m.groups().iter().map(|g| g.components).sum();
+        let mut v = vec![0.0; n_components];
+        m.residuals(&mut v);
+        let evals = m.evaluate_slots(&m.problem.params, &m.problem.points);
+        let shared = m.evaluate_shared(&m.problem.params, &m.problem.points);
+        let n = m.groups().len();
+        let weights: Vec<f64> = (0..n).map(|k| 0.2 + (k % 7) as f64 * 0.3).collect();
+        (m, v, evals, shared, weights)
+    }
+
     #[test]
     fn an_inexact_step_solved_to_round_off_is_the_exact_step() {
         for extras in [false, true] {
-            let mut m = model(extras);
-            let n_components: usize = m.groups().iter().map(|g| g.components).sum();
-            let mut v = vec![0.0; n_components];
-            m.residuals(&mut v);
-            let evals = m.evaluate_slots(&m.problem.params, &m.problem.points);
-            let shared = m.evaluate_shared(&m.problem.params, &m.problem.points);
+            let (mut m, v, evals, shared, weights) = linearised(extras);
             let n = m.groups().len();
-            let weights: Vec<f64> = (0..n).map(|k| 0.2 + (k % 7) as f64 * 0.3).collect();
             let lambda = 1e-3;
             let exact = m
                 .solve_corrections(&evals, &shared, &weights, &v, lambda)
@@ -530,17 +546,10 @@ mod tests {
     #[test]
     fn an_unfinished_inexact_step_predicts_the_decrease_of_its_own_corrections() {
         for extras in [false, true] {
-            let mut m = model(extras);
-            let n_components: usize = m.groups().iter().map(|g| g.components).sum();
-            let mut v = vec![0.0; n_components];
-            m.residuals(&mut v);
-            let evals = m.evaluate_slots(&m.problem.params, &m.problem.points);
-            let shared = m.evaluate_shared(&m.problem.params, &m.problem.points);
-            let n = m.groups().len();
-            let ones = vec![1.0; n];
+            let (mut m, v, evals, shared, weights) = linearised(extras);
+            let ones = vec![1.0; m.groups().len()];
             m.solve_corrections(&evals, &shared, &ones, &v, 0.1)
                 .unwrap();
-            let weights: Vec<f64> = (0..n).map(|k| 0.2 + (k % 7) as f64 * 0.3).collect();
             // Damped or not, the predicted decrease is that of the linearisation itself.
             let lambda = 1e-3;
             m.step_tolerance = 0.9;
