@@ -51,9 +51,8 @@ struct InexactStart<const B: usize> {
     bpt: Vec<[f64; 3]>,
     zb: Vec<[f64; 3]>,
     vdiag: Vec<[f64; 3]>,
-    /// Per reduced unknown: the gradient, the reduced right-hand side, the diagonal of U
-    /// (undamped, centres included) and the weight of an observed centre.
-    gradient: Vec<f64>,
+    /// Per reduced unknown: the reduced right-hand side, the diagonal of U (undamped, centres
+    /// included) and the weight of an observed centre.
     rhs: Vec<f64>,
     diag_u: Vec<f64>,
     centre_weight: Vec<f64>,
@@ -106,7 +105,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         let mut zb = vec![[0.0; 3]; n_points];
         let mut vdiag = vec![[0.0; 3]; n_points];
         let slot_free = &self.slot_free;
-        // Per chunk: [g | rhs | diag] of n_free blocks each, from the image observations.
+        // Per chunk: [rhs | diag] of n_free blocks each, from the image observations.
         let parts: Vec<Result<Vec<[f64; B]>, usize>> = self
             .point_order
             .par_chunks(size)
@@ -115,9 +114,8 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             .zip(zb.par_chunks_mut(size))
             .zip(vdiag.par_chunks_mut(size))
             .map(|((((order, vinv), bpt), zb), vdiag)| {
-                let mut out = vec![[0.0; B]; 3 * n_free];
-                let (g, rest) = out.split_at_mut(n_free);
-                let (r, d) = rest.split_at_mut(n_free);
+                let mut out = vec![[0.0; B]; 2 * n_free];
+                let (r, d) = out.split_at_mut(n_free);
                 for (q, &i) in order.iter().enumerate() {
                     let i = i as usize;
                     let (vi, bp, diag) = self.point_block(i, evals, weights, v, lambda).ok_or(i)?;
@@ -133,10 +131,9 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                         let jpz = jp_times(e, &z);
                         let t = [e.v[0] - jpz[0], e.v[1] - jpz[1]];
                         let f = f as usize;
-                        let (g, r, d) = (&mut g[f], &mut r[f], &mut d[f]);
+                        let (r, d) = (&mut r[f], &mut d[f]);
                         for a in 0..B {
                             let (j0, j1) = (e.jc[0][a], e.jc[1][a]);
-                            g[a] += w * (j0 * e.v[0] + j1 * e.v[1]);
                             r[a] += w * (j0 * t[0] + j1 * t[1]);
                             d[a] += w * (j0 * j0 + j1 * j1);
                         }
@@ -149,7 +146,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             .into_iter()
             .collect::<Result<Vec<_>, usize>>()
             .map_err(|i| self.singular_point(i))?;
-        let total = add_in_order(&parts, 3 * n_free);
+        let total = add_in_order(&parts, 2 * n_free);
         let mut sums: Vec<f64> = total.iter().flatten().copied().collect();
         // Observed centres: weight on the first three parameters of their image (kept apart
         // from U's diagonal for the product).
@@ -162,7 +159,6 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             for a in 0..3 {
                 let (at, va) = (f as usize * B + a, v[self.centre_offset + 3 * k + a]);
                 sums[at] += w * va;
-                sums[n + at] += w * va;
                 centre_weight[at] += w;
             }
         }
@@ -174,17 +170,15 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             .collect();
         for &at in &held {
             sums[at] = 0.0;
-            sums[n + at] = 0.0;
         }
-        let diag_u = (0..n).map(|k| sums[2 * n + k] + centre_weight[k]).collect();
+        let diag_u = (0..n).map(|k| sums[n + k] + centre_weight[k]).collect();
         Ok(InexactStart {
             slot_weight,
             vinv,
             bpt,
             zb,
             vdiag,
-            gradient: sums[..n].to_vec(),
-            rhs: sums[n..2 * n].to_vec(),
+            rhs: sums[..n].to_vec(),
             diag_u,
             centre_weight,
             held,
@@ -214,7 +208,6 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             bpt,
             zb,
             vdiag,
-            gradient,
             rhs,
             diag_u,
             centre_weight,
@@ -294,7 +287,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         let mut x = vec![0.0; n];
         let mut wx = vec![[0.0; 3]; n_points];
         let mut zp = vec![[0.0; 3]; n_points];
-        let mut r = rhs;
+        let mut r = rhs.clone();
         let mut z = r.clone();
         if !self.solver.solve_kept(&mut z) {
             return Ok(None);
@@ -346,7 +339,9 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         // 2 h^T g - h^T N h, from the damped system's rows: they give N_d h = (g - r, b_p), r
         // the reduced system's residual, so that 2 h^T g - h^T N h = h_c^T (g + r) + h_p^T b_p
         // + lambda h^T D h, D the diagonal damped (r is orthogonal to x in conjugate gradients,
-        // so the term vanishes but for round-off).
+        // so the term vanishes but for round-off). The cameras' gradient is the reduced
+        // right-hand side plus W V^-1 b_p, and x^T W V^-1 b_p = sum over points of
+        // b_p . V^-1 W^T x, which the iterations summed: no pass for g.
         let dp_ordered: Vec<[f64; 3]> = zb
             .par_iter()
             .zip(&wx)
@@ -358,8 +353,11 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 predicted += d[c] * bpt[q][c] + lambda * vdiag[q][c] * d[c] * d[c];
             }
         }
+        for (b, w) in bpt.iter().zip(&wx) {
+            predicted += b[0] * w[0] + b[1] * w[1] + b[2] * w[2];
+        }
         for k in 0..n {
-            predicted += x[k] * (gradient[k] + r[k]) + lambda * diag_u[k] * x[k] * x[k];
+            predicted += x[k] * (rhs[k] + r[k]) + lambda * diag_u[k] * x[k] * x[k];
         }
         let mut dp = vec![[0.0; 3]; n_points];
         let mut vinv_by_point = vec![[0.0; 9]; n_points];
