@@ -335,35 +335,26 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             self.timings.schur += t0.elapsed().as_secs_f64();
             return Ok(None);
         }
-        // The points: dp = V^-1 (b_p - W^T x). The predicted decrease of the undamped model,
+        // The points: dp = V^-1 b_p - V^-1 W^T x. The predicted decrease of the undamped model,
         // 2 h^T g - h^T N h, from the damped system's rows: they give N_d h = (g - r, b_p), r
         // the reduced system's residual, so that 2 h^T g - h^T N h = h_c^T (g + r) + h_p^T b_p
         // + lambda h^T D h, D the diagonal damped (r is orthogonal to x in conjugate gradients,
         // so the term vanishes but for round-off). The cameras' gradient is the reduced
         // right-hand side plus W V^-1 b_p, and x^T W V^-1 b_p = sum over points of
-        // b_p . V^-1 W^T x, which the iterations summed: no pass for g.
-        let dp_ordered: Vec<[f64; 3]> = zb
-            .par_iter()
-            .zip(&wx)
-            .map(|(b, w)| [b[0] - w[0], b[1] - w[1], b[2] - w[2]])
-            .collect();
+        // b_p . V^-1 W^T x, so that with h_p^T b_p the points give b_p . V^-1 b_p: no pass for g.
         let mut predicted = 0.0;
-        for (q, d) in dp_ordered.iter().enumerate() {
-            for c in 0..3 {
-                predicted += d[c] * bpt[q][c] + lambda * vdiag[q][c] * d[c] * d[c];
-            }
-        }
-        for (b, w) in bpt.iter().zip(&wx) {
-            predicted += b[0] * w[0] + b[1] * w[1] + b[2] * w[2];
-        }
-        for k in 0..n {
-            predicted += x[k] * (rhs[k] + r[k]) + lambda * diag_u[k] * x[k] * x[k];
-        }
         let mut dp = vec![[0.0; 3]; n_points];
         let mut vinv_by_point = vec![[0.0; 9]; n_points];
         for (q, &i) in self.point_order.iter().enumerate() {
-            dp[i as usize] = dp_ordered[q];
+            let d: [f64; 3] = std::array::from_fn(|c| zb[q][c] - wx[q][c]);
+            for c in 0..3 {
+                predicted += bpt[q][c] * zb[q][c] + lambda * vdiag[q][c] * d[c] * d[c];
+            }
+            dp[i as usize] = d;
             vinv_by_point[i as usize] = vinv[q];
+        }
+        for k in 0..n {
+            predicted += x[k] * (rhs[k] + r[k]) + lambda * diag_u[k] * x[k] * x[k];
         }
         self.timings.schur += t0.elapsed().as_secs_f64();
         self.timings.solves += 1;
