@@ -237,34 +237,32 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 .map(|((order, vinv), zx)| {
                     let mut out = vec![[0.0; B]; n_free];
                     let mut jx = Vec::new();
-                    for (q, &i) in order.iter().enumerate() {
+                    for ((&i, vinv), zx) in order.iter().zip(vinv).zip(zx.iter_mut()) {
                         let (s0, s1) = self.point_slots[i as usize];
+                        // The point's slots as slices: no bounds checks in the loops below. A fixed
+                        // image's u32::MAX is past the end of `xb` and `out`.
+                        let (evals, free, slot_weight) =
+                            (&evals[s0..s1], &slot_free[s0..s1], &slot_weight[s0..s1]);
                         jx.clear();
                         let mut u = [0.0; 3];
-                        for s in s0..s1 {
-                            let f = slot_free[s];
-                            let (e, w) = (&evals[s], slot_weight[s]);
-                            let t = if f == u32::MAX {
-                                [0.0; 2]
-                            } else {
-                                jc_times(e, &xb[f as usize])
+                        for ((e, &f), &w) in evals.iter().zip(free).zip(slot_weight) {
+                            let t = match xb.get(f as usize) {
+                                Some(xf) => jc_times(e, xf),
+                                None => [0.0; 2],
                             };
                             for (c, uc) in u.iter_mut().enumerate() {
                                 *uc += w * (e.jp[0][c] * t[0] + e.jp[1][c] * t[1]);
                             }
                             jx.push(t);
                         }
-                        let z = times3(&vinv[q], &u);
-                        zx[q] = z;
-                        for (s, t) in (s0..s1).zip(&jx) {
-                            let f = slot_free[s];
-                            if f == u32::MAX {
+                        let z = times3(vinv, &u);
+                        *zx = z;
+                        for (((e, &f), &w), t) in evals.iter().zip(free).zip(slot_weight).zip(&jx) {
+                            let Some(o) = out.get_mut(f as usize) else {
                                 continue;
-                            }
-                            let (e, w) = (&evals[s], slot_weight[s]);
+                            };
                             let jz = jp_times(e, &z);
                             let d = [w * (t[0] - jz[0]), w * (t[1] - jz[1])];
-                            let o = &mut out[f as usize];
                             for a in 0..B {
                                 o[a] += e.jc[0][a] * d[0] + e.jc[1][a] * d[1];
                             }
