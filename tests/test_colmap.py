@@ -482,3 +482,34 @@ def test_intrinsics_on_request_are_estimated(tmp_path):
     free.export(out)
     cams, _, _ = read_text(out)
     assert cams[0]["params"][0] == pytest.approx(est[("1", "f")]["value"], rel=1e-12)
+
+
+def test_intrinsics_inexact_reweighting_steps_find_what_exact_steps_find(tmp_path):
+    """With intrinsics free the reduced system has a border; the reweighting steps still run
+    inexactly (conjugate gradients over the images' and the shared parameters). Forming every
+    step instead must flag the same observations, give the same sigma0 and the same
+    intrinsics to well within their standard deviations, and the same standard deviations
+    (formed once more for the last step's weights). Focal lengths and distortion: this
+    geometry determines them well (the principal points it hardly does, and the standard
+    deviations of such near-singular parameters follow the damping of the last step)."""
+    planted = [(5, 25.0), (170, -30.0), (333, 20.0), (700, 40.0)]
+    m, _ = synthetic_model(seed=3, outliers=planted)
+    m["cameras"][0]["params"] = [816.0, 400.0, 300.0, -0.01]
+    folder = write_text(tmp_path / "sparse", m)
+    settings = {"intrinsics": "focal_and_distortion"}
+    inexact = krarup.adjust(folder, method="danish", settings=settings)
+    exact = krarup.adjust(
+        folder, method="danish", settings={**settings, "reweighting_tolerance": 0.0}
+    )
+    reweighting = sum(t["phase"] != "least_squares" for t in inexact.trace)
+    assert 0 < inexact.timings["inexact_steps"] <= reweighting
+    assert exact.timings["inexact_steps"] == 0
+    assert inexact.status == exact.status == "converged"
+    assert np.array_equal(inexact.gross, exact.gross)
+    assert {k for k, _ in planted} <= set(np.flatnonzero(inexact.gross))
+    assert inexact.sigma0 == pytest.approx(exact.sigma0, rel=1e-3)
+    assert len(inexact.cameras) == len(exact.cameras) == 4
+    for a, b in zip(inexact.cameras, exact.cameras):
+        assert (a["camera"], a["parameter"]) == (b["camera"], b["parameter"])
+        assert abs(a["value"] - b["value"]) < 0.01 * b["sd"], (a, b)
+        assert a["sd"] == pytest.approx(b["sd"], rel=1e-3), (a, b)

@@ -73,7 +73,7 @@ pub struct SharedEstimate {
 const CORRELATION_WARNING: f64 = 0.95;
 
 fn shared_estimates<const B: usize, P: Projector<B>>(
-    model: &SchurModel<B, P>,
+    model: &mut SchurModel<B, P>,
     sigma0: f64,
 ) -> (Vec<SharedEstimate>, Vec<String>) {
     let names = model.projector().shared_names();

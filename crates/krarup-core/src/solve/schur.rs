@@ -23,6 +23,9 @@ pub use approximate::{Approximation, SAMPLE_SEED};
 pub use border::{SharedJacobian, SharedLayout, SharedPrior};
 pub use precision::Cofactors;
 
+/// The least Levenberg-Marquardt damping a step is given.
+const LAMBDA_FLOOR: f64 = 1e-10;
+
 /// A camera model: image coordinates of a point from an image's parameter block.
 pub trait Projector<const B: usize>: Sync {
     /// What all observations of one image share (a rotation matrix, say), computed once per
@@ -350,6 +353,9 @@ pub struct SchurModel<const B: usize, P: Projector<B>> {
     prior_offset: usize,
     /// Z and M^-1 of the last bordered solve.
     border_solution: Option<border::BorderSolution>,
+    /// The weights and damping of the last step when it was inexact with shared parameters:
+    /// `border_solution` is then that of an older formed system.
+    border_stale: Option<(Vec<f64>, f64)>,
     /// Per free image: which of its parameters are held fixed (a minimal datum).
     held: Vec<[bool; B]>,
     /// Blocks of the reduced system in the block row or column of each image with held
@@ -613,7 +619,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         }
         let mut solver = ReducedSolver::new(pattern, kind)?;
         // Inexact reweighting steps are preconditioned by the last factorisation.
-        solver.keep_factorisation(options.reweighting_tolerance > 0.0 && n_shared == 0);
+        solver.keep_factorisation(options.reweighting_tolerance > 0.0);
         let length_scale = match problem.length_scale {
             Some(h) => h,
             None => viewing_distance(&problem, &projector),
@@ -654,6 +660,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             centre_offset,
             prior_offset,
             border_solution: None,
+            border_stale: None,
             held,
             held_blocks,
         })
@@ -676,8 +683,26 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
     }
 
     /// Cofactors of the shared parameters (K x K row-major) from the normal equations of the
-    /// last solve; `None` without shared parameters.
-    pub fn shared_cofactors(&self) -> Option<&[f64]> {
+    /// last solve; `None` without shared parameters or when that system is singular. When
+    /// the last solve was inexact the system is formed for its weights at the current
+    /// estimate, with the least damping a step may have (without a datum the cofactors depend
+    /// on the damping a little; a step ends there as it converges), or else with the
+    /// step's own.
+    pub fn shared_cofactors(&mut self) -> Option<&[f64]> {
+        if let Some((weights, lambda)) = self.border_stale.take() {
+            let evals = self.evaluate_slots(&self.problem.params, &self.problem.points);
+            let shared = self.evaluate_shared(&self.problem.params, &self.problem.points);
+            let n_components = self.groups.iter().map(|g| g.components).sum();
+            let mut v = vec![0.0; n_components];
+            self.residuals(&mut v);
+            let formed = [lambda.min(LAMBDA_FLOOR), lambda].iter().any(|&l| {
+                self.solve_corrections(&evals, &shared, &weights, &v, l)
+                    .is_ok()
+            });
+            if !formed {
+                self.border_solution = None;
+            }
+        }
         self.border_solution.as_ref().map(|b| b.m_inv.as_slice())
     }
 
@@ -907,8 +932,8 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         let (s0, s1) = self.point_slots[i];
         let mut m = [0.0; 9];
         let mut bp = [0.0; 3];
-        for s in s0..s1 {
-            let (e, w) = (&evals[s], weights[self.slot_obs[s] as usize]);
+        for (e, &k) in evals[s0..s1].iter().zip(&self.slot_obs[s0..s1]) {
+            let w = weights[k as usize];
             for r in 0..2 {
                 for a in 0..3 {
                     bp[a] += w * e.jp[r][a] * e.v[r];
@@ -1132,6 +1157,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             Some(system) => match border::solve_bordered(&mut self.solver, &blocks, &rhs, system) {
                 Ok((x, dg, solution)) => {
                     self.border_solution = Some(solution);
+                    self.border_stale = None;
                     (x, dg)
                 }
                 Err(border::BorderFailure::Reduced(e)) => return Err(self.singular_reduced(e)),
@@ -1635,9 +1661,8 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         let mut trial = vec![0.0; residuals.len()];
         for attempt in 0..=self.max_retries {
             // The first try of a reweighting step may be inexact; a retry forms the system.
-            // A factorisation is kept only without shared parameters (see `new`).
-            let inexact = if attempt == 0 && self.step_tolerance > 0.0 && self.solver.has_kept() {
-                self.inexact_corrections(evals, weights, residuals, lambda)?
+            let inexact = if attempt == 0 && self.step_tolerance > 0.0 {
+                self.inexact_corrections(evals, &shared, weights, residuals, lambda)?
             } else {
                 None
             };
@@ -1711,7 +1736,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                             0.0
                         };
                         let factor = (1.0 - (2.0 * rho - 1.0).powi(3)).max(1.0 / 3.0);
-                        (lambda * factor).max(1e-10)
+                        (lambda * factor).max(LAMBDA_FLOOR)
                     } else {
                         // The model promised too much: damp the next step as a retry would.
                         lambda * 10.0

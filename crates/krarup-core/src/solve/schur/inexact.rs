@@ -14,7 +14,7 @@
 use rayon::prelude::*;
 
 use super::super::small::times3;
-use super::{Eval, LinearStep, Projector, SchurModel};
+use super::{Eval, LinearStep, Projector, SchurModel, SharedJacobian};
 use crate::robust::ModelFailure;
 use std::time::Instant;
 
@@ -51,11 +51,12 @@ struct InexactStart<const B: usize> {
     bpt: Vec<[f64; 3]>,
     zb: Vec<[f64; 3]>,
     vdiag: Vec<[f64; 3]>,
-    /// Per reduced unknown: the reduced right-hand side, the diagonal of U (undamped, centres
-    /// included) and the weight of an observed centre.
+    /// Per reduced unknown (the images' parameters, then the shared ones): the reduced
+    /// right-hand side, the diagonal of U or Hgg (undamped, centres and priors included) and
+    /// the weight of an observed centre or of a prior.
     rhs: Vec<f64>,
     diag_u: Vec<f64>,
-    centre_weight: Vec<f64>,
+    extra_weight: Vec<f64>,
     /// Reduced unknowns held fixed (rows of the identity).
     held: Vec<usize>,
 }
@@ -87,12 +88,14 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
     fn inexact_start(
         &self,
         evals: &[Eval<B>],
+        shared: &[SharedJacobian],
         weights: &[f64],
         v: &[f64],
         lambda: f64,
     ) -> Result<InexactStart<B>, ModelFailure> {
         let n_free = self.solver.pattern().n;
         let n = n_free * B;
+        let k_all = self.n_shared;
         let n_points = self.problem.points.len();
         let size = chunk_size(n_points);
         let slot_weight: Vec<f64> = self
@@ -105,8 +108,10 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         let mut zb = vec![[0.0; 3]; n_points];
         let mut vdiag = vec![[0.0; 3]; n_points];
         let slot_free = &self.slot_free;
-        // Per chunk: [rhs | diag] of n_free blocks each, from the image observations.
-        let parts: Vec<Result<Vec<[f64; B]>, usize>> = self
+        // Per chunk: [rhs | diag] of n_free blocks each, from the image observations, and
+        // [rhs | diag] of the shared parameters.
+        type Part<const B: usize> = (Vec<[f64; B]>, Vec<f64>);
+        let parts: Vec<Result<Part<B>, usize>> = self
             .point_order
             .par_chunks(size)
             .zip(vinv.par_chunks_mut(size))
@@ -115,42 +120,63 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             .zip(vdiag.par_chunks_mut(size))
             .map(|((((order, vinv), bpt), zb), vdiag)| {
                 let mut out = vec![[0.0; B]; 2 * n_free];
+                let mut out_g = vec![0.0; 2 * k_all];
                 let (r, d) = out.split_at_mut(n_free);
+                let (rg, dg) = out_g.split_at_mut(k_all);
                 for (q, &i) in order.iter().enumerate() {
                     let i = i as usize;
                     let (vi, bp, diag) = self.point_block(i, evals, weights, v, lambda).ok_or(i)?;
                     let z = times3(&vi, &bp);
                     (vinv[q], bpt[q], zb[q], vdiag[q]) = (vi, bp, z, diag);
                     let (s0, s1) = self.point_slots[i];
-                    for (s, e) in (s0..s1).zip(&evals[s0..s1]) {
-                        let f = slot_free[s];
-                        if f == u32::MAX {
-                            continue;
-                        }
-                        let w = slot_weight[s];
+                    let slots = evals[s0..s1]
+                        .iter()
+                        .zip(&slot_free[s0..s1])
+                        .zip(&slot_weight[s0..s1]);
+                    for (s, ((e, &f), &w)) in (s0..).zip(slots) {
                         let jpz = jp_times(e, &z);
                         let t = [e.v[0] - jpz[0], e.v[1] - jpz[1]];
-                        let f = f as usize;
-                        let (r, d) = (&mut r[f], &mut d[f]);
-                        for a in 0..B {
-                            let (j0, j1) = (e.jc[0][a], e.jc[1][a]);
-                            r[a] += w * (j0 * t[0] + j1 * t[1]);
-                            d[a] += w * (j0 * j0 + j1 * j1);
+                        // A fixed image's u32::MAX is past the end.
+                        if let (Some(r), Some(d)) = (r.get_mut(f as usize), d.get_mut(f as usize)) {
+                            for a in 0..B {
+                                let (j0, j1) = (e.jc[0][a], e.jc[1][a]);
+                                r[a] += w * (j0 * t[0] + j1 * t[1]);
+                                d[a] += w * (j0 * j0 + j1 * j1);
+                            }
+                        }
+                        // Without shared parameters `shared` is empty.
+                        if let Some(sh) = shared.get(s) {
+                            for a in 0..sh.count {
+                                let (j0, j1) = (sh.d[0][a], sh.d[1][a]);
+                                rg[sh.start + a] += w * (j0 * t[0] + j1 * t[1]);
+                                dg[sh.start + a] += w * (j0 * j0 + j1 * j1);
+                            }
                         }
                     }
                 }
-                Ok(out)
+                Ok((out, out_g))
             })
             .collect();
         let parts = parts
             .into_iter()
             .collect::<Result<Vec<_>, usize>>()
             .map_err(|i| self.singular_point(i))?;
-        let total = add_in_order(&parts, 2 * n_free);
-        let mut sums: Vec<f64> = total.iter().flatten().copied().collect();
-        // Observed centres: weight on the first three parameters of their image (kept apart
-        // from U's diagonal for the product).
-        let mut centre_weight = vec![0.0; n];
+        let (blocks, shared_parts): (Vec<_>, Vec<_>) = parts.into_iter().unzip();
+        let total = add_in_order(&blocks, 2 * n_free);
+        let mut total_g = vec![0.0; 2 * k_all];
+        for g in &shared_parts {
+            for (t, x) in total_g.iter_mut().zip(g) {
+                *t += x;
+            }
+        }
+        // Unknowns: the n reduced image parameters, then the k_all shared ones.
+        let (rhs_c, diag_c) = total.split_at(n_free);
+        let (rhs_g, diag_g) = total_g.split_at(k_all);
+        let mut rhs: Vec<f64> = rhs_c.iter().flatten().chain(rhs_g).copied().collect();
+        let mut diag_u: Vec<f64> = diag_c.iter().flatten().chain(diag_g).copied().collect();
+        // Observed centres (weight on the first three parameters of their image) and priors of
+        // shared parameters: kept apart from the diagonal for the product.
+        let mut extra_weight = vec![0.0; n + k_all];
         for (k, c) in self.problem.centres.iter().enumerate() {
             let Some(f) = self.free[c.image as usize] else {
                 continue;
@@ -158,9 +184,15 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             let w = weights[self.centre_group(k)];
             for a in 0..3 {
                 let (at, va) = (f as usize * B + a, v[self.centre_offset + 3 * k + a]);
-                sums[at] += w * va;
-                centre_weight[at] += w;
+                rhs[at] += w * va;
+                extra_weight[at] += w;
             }
+        }
+        for (k, prior) in self.problem.shared_priors.iter().enumerate() {
+            let g = self.prior_group(k);
+            let w = weights[g];
+            rhs[n + prior.index] += w * v[self.offset_of(g)];
+            extra_weight[n + prior.index] += w;
         }
         let held: Vec<usize> = self
             .held
@@ -169,37 +201,46 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             .flat_map(|(f, h)| (0..B).filter(|&r| h[r]).map(move |r| f * B + r))
             .collect();
         for &at in &held {
-            sums[at] = 0.0;
+            rhs[at] = 0.0;
         }
-        let diag_u = (0..n).map(|k| sums[n + k] + centre_weight[k]).collect();
+        for (d, w) in diag_u.iter_mut().zip(&extra_weight) {
+            *d += w;
+        }
         Ok(InexactStart {
             slot_weight,
             vinv,
             bpt,
             zb,
             vdiag,
-            rhs: sums[..n].to_vec(),
+            rhs,
             diag_u,
-            centre_weight,
+            extra_weight,
             held,
         })
     }
 
     /// The inexact step, or `None` when conjugate gradients did not reach the tolerance within
     /// `inexact_max_cg` ([`INEXACT_MAX_CG`]) iterations, or the system is not positive
-    /// definite at this damping: the caller then forms the reduced system. Only for models
-    /// without shared parameters.
+    /// definite at this damping, or no formed system is kept to precondition it: the caller
+    /// then forms the reduced system. Shared parameters (`shared`, empty without them) are
+    /// unknowns of the conjugate gradients after the images' reduced ones.
     pub(super) fn inexact_corrections(
         &mut self,
         evals: &[Eval<B>],
+        shared: &[SharedJacobian],
         weights: &[f64],
         v: &[f64],
         lambda: f64,
     ) -> Result<Option<LinearStep<B>>, ModelFailure> {
         let t0 = Instant::now();
-        let start = self.inexact_start(evals, weights, v, lambda)?;
+        let k_all = self.n_shared;
+        if !self.solver.has_kept() || (k_all > 0 && self.border_solution.is_none()) {
+            return Ok(None);
+        }
+        let start = self.inexact_start(evals, shared, weights, v, lambda)?;
         let n_free = self.solver.pattern().n;
         let n = n_free * B;
+        let n_all = n + k_all;
         let n_points = self.problem.points.len();
         let size = chunk_size(n_points);
         let InexactStart {
@@ -210,46 +251,58 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             vdiag,
             rhs,
             diag_u,
-            centre_weight,
+            extra_weight,
             held,
         } = start;
         let slot_free = &self.slot_free;
-        // The diagonal of the product: damping of U and the centres.
-        let diagonal: Vec<f64> = (0..n)
-            .map(|k| lambda * diag_u[k] + centre_weight[k])
+        // The diagonal of the product: damping, the centres and the priors.
+        let diagonal: Vec<f64> = (0..n_all)
+            .map(|k| lambda * diag_u[k] + extra_weight[k])
             .collect();
-        // y = S x, with S = U + damping - W V^-1 W^T (held parameters: rows of the identity),
-        // point by point: W^T x, V^-1, then W back, in one pass over the slots. Each point's
-        // V^-1 W^T x goes to `zx`, for the back-substitution.
+        // y = S x for the reduced system (held parameters: rows of the identity), point by
+        // point: W^T x, V^-1, then W back, in one pass over the slots. Each point's V^-1 W^T x
+        // goes to `zx`, for the back-substitution.
         let product = |x: &[f64], y: &mut [f64], zx: &mut [[f64; 3]]| {
-            let mut xb: Vec<[f64; B]> = x
+            let mut xb: Vec<[f64; B]> = x[..n]
                 .chunks_exact(B)
                 .map(|c| std::array::from_fn(|a| c[a]))
                 .collect();
             for &at in &held {
                 xb[at / B][at % B] = 0.0;
             }
-            let parts: Vec<Vec<[f64; B]>> = self
+            let xg = &x[n..];
+            let parts: Vec<(Vec<[f64; B]>, Vec<f64>)> = self
                 .point_order
                 .par_chunks(size)
                 .zip(vinv.par_chunks(size))
                 .zip(zx.par_chunks_mut(size))
                 .map(|((order, vinv), zx)| {
                     let mut out = vec![[0.0; B]; n_free];
+                    let mut out_g = vec![0.0; k_all];
                     let mut jx = Vec::new();
                     for ((&i, vinv), zx) in order.iter().zip(vinv).zip(zx.iter_mut()) {
                         let (s0, s1) = self.point_slots[i as usize];
                         // The point's slots as slices: no bounds checks in the loops below. A fixed
-                        // image's u32::MAX is past the end of `xb` and `out`.
+                        // image's u32::MAX is past the end of `xb` and `out`; without shared
+                        // parameters `shared` is empty.
                         let (evals, free, slot_weight) =
                             (&evals[s0..s1], &slot_free[s0..s1], &slot_weight[s0..s1]);
                         jx.clear();
                         let mut u = [0.0; 3];
-                        for ((e, &f), &w) in evals.iter().zip(free).zip(slot_weight) {
-                            let t = match xb.get(f as usize) {
+                        for (s, ((e, &f), &w)) in
+                            (s0..).zip(evals.iter().zip(free).zip(slot_weight))
+                        {
+                            let mut t = match xb.get(f as usize) {
                                 Some(xf) => jc_times(e, xf),
                                 None => [0.0; 2],
                             };
+                            if let Some(sh) = shared.get(s) {
+                                for a in 0..sh.count {
+                                    let g = xg[sh.start + a];
+                                    t[0] += sh.d[0][a] * g;
+                                    t[1] += sh.d[1][a] * g;
+                                }
+                            }
                             for (c, uc) in u.iter_mut().enumerate() {
                                 *uc += w * (e.jp[0][c] * t[0] + e.jp[1][c] * t[1]);
                             }
@@ -257,44 +310,75 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                         }
                         let z = times3(vinv, &u);
                         *zx = z;
-                        for (((e, &f), &w), t) in evals.iter().zip(free).zip(slot_weight).zip(&jx) {
-                            let Some(o) = out.get_mut(f as usize) else {
-                                continue;
-                            };
+                        let slots = evals.iter().zip(free).zip(slot_weight).zip(&jx);
+                        for (s, (((e, &f), &w), t)) in (s0..).zip(slots) {
                             let jz = jp_times(e, &z);
                             let d = [w * (t[0] - jz[0]), w * (t[1] - jz[1])];
-                            for a in 0..B {
-                                o[a] += e.jc[0][a] * d[0] + e.jc[1][a] * d[1];
+                            if let Some(o) = out.get_mut(f as usize) {
+                                for a in 0..B {
+                                    o[a] += e.jc[0][a] * d[0] + e.jc[1][a] * d[1];
+                                }
+                            }
+                            if let Some(sh) = shared.get(s) {
+                                for a in 0..sh.count {
+                                    out_g[sh.start + a] += sh.d[0][a] * d[0] + sh.d[1][a] * d[1];
+                                }
                             }
                         }
                     }
-                    out
+                    (out, out_g)
                 })
                 .collect();
-            let sum = add_in_order(&parts, n_free);
-            for (k, yk) in y.iter_mut().enumerate() {
+            let (blocks, shared_parts): (Vec<_>, Vec<_>) = parts.into_iter().unzip();
+            let sum = add_in_order(&blocks, n_free);
+            for (k, yk) in y[..n].iter_mut().enumerate() {
                 *yk = sum[k / B][k % B] + diagonal[k] * xb[k / B][k % B];
+            }
+            for (a, yg) in y[n..].iter_mut().enumerate() {
+                *yg = shared_parts.iter().map(|g| g[a]).sum::<f64>() + diagonal[n + a] * xg[a];
             }
             for &at in &held {
                 y[at] = x[at];
             }
         };
+        // The preconditioner: the inverse of the last formed reduced system, with a border
+        // [S C; C^T G] by blocks from the kept factorisation of S, Z = S^-1 C and
+        // M^-1 = (G - C^T Z)^-1: y_g = M^-1 (r_g - Z^T r_c), y_c = S^-1 r_c - Z y_g.
+        let precondition = |z: &mut [f64]| {
+            let (zc, zg) = z.split_at_mut(n);
+            let Some(border) = self.border_solution.as_ref().filter(|_| k_all > 0) else {
+                return self.solver.solve_kept(zc);
+            };
+            let c: Vec<f64> = (0..k_all).map(|a| zg[a] - dot(&border.z[a], zc)).collect();
+            if !self.solver.solve_kept(zc) {
+                return false;
+            }
+            for a in 0..k_all {
+                zg[a] = (0..k_all).map(|b| border.m_inv[a * k_all + b] * c[b]).sum();
+            }
+            for (za, &ya) in border.z.iter().zip(zg.iter()) {
+                for (x, zi) in zc.iter_mut().zip(za) {
+                    *x -= zi * ya;
+                }
+            }
+            true
+        };
         // Conjugate gradients from zero, preconditioned by the kept factorisation; the residual
         // is measured in the norm of the preconditioner (independent of parameter scales).
         // Along with x, each point's V^-1 W^T x is summed from the products' V^-1 W^T p.
-        let mut x = vec![0.0; n];
+        let mut x = vec![0.0; n_all];
         let mut wx = vec![[0.0; 3]; n_points];
         let mut zp = vec![[0.0; 3]; n_points];
         let mut r = rhs.clone();
         let mut z = r.clone();
-        if !self.solver.solve_kept(&mut z) {
+        if !precondition(&mut z) {
             return Ok(None);
         }
         let rz0 = dot(&r, &z);
         if !(rz0 >= 0.0) {
             return Ok(None);
         }
-        let (mut p, mut rz, mut q) = (z.clone(), rz0, vec![0.0; n]);
+        let (mut p, mut rz, mut q) = (z.clone(), rz0, vec![0.0; n_all]);
         let target = self.step_tolerance * self.step_tolerance * rz0;
         let mut iterations = 0;
         let mut reached = rz0 == 0.0;
@@ -306,7 +390,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 break;
             }
             let alpha = rz / pq;
-            for i in 0..n {
+            for i in 0..n_all {
                 x[i] += alpha * p[i];
                 r[i] -= alpha * q[i];
             }
@@ -316,7 +400,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 }
             });
             z.copy_from_slice(&r);
-            self.solver.solve_kept(&mut z);
+            precondition(&mut z);
             let rz_new = dot(&r, &z);
             if rz_new <= target {
                 reached = true;
@@ -324,7 +408,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             }
             let beta = rz_new / rz;
             rz = rz_new;
-            for i in 0..n {
+            for i in 0..n_all {
                 p[i] = z[i] + beta * p[i];
             }
         }
@@ -337,9 +421,10 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         // 2 h^T g - h^T N h, from the damped system's rows: they give N_d h = (g - r, b_p), r
         // the reduced system's residual, so that 2 h^T g - h^T N h = h_c^T (g + r) + h_p^T b_p
         // + lambda h^T D h, D the diagonal damped (r is orthogonal to x in conjugate gradients,
-        // so the term vanishes but for round-off). The cameras' gradient is the reduced
-        // right-hand side plus W V^-1 b_p, and x^T W V^-1 b_p = sum over points of
-        // b_p . V^-1 W^T x, so that with h_p^T b_p the points give b_p . V^-1 b_p: no pass for g.
+        // so the term vanishes but for round-off). The gradient of the images' and the shared
+        // parameters is the reduced right-hand side plus W V^-1 b_p, and x^T W V^-1 b_p = sum
+        // over points of b_p . V^-1 W^T x, so that with h_p^T b_p the points give
+        // b_p . V^-1 b_p: no pass for g.
         let mut predicted = 0.0;
         let mut dp = vec![[0.0; 3]; n_points];
         let mut vinv_by_point = vec![[0.0; 9]; n_points];
@@ -351,17 +436,20 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             dp[i as usize] = d;
             vinv_by_point[i as usize] = vinv[q];
         }
-        for k in 0..n {
+        for k in 0..n_all {
             predicted += x[k] * (rhs[k] + r[k]) + lambda * diag_u[k] * x[k] * x[k];
         }
         self.timings.schur += t0.elapsed().as_secs_f64();
         self.timings.solves += 1;
         self.timings.inexact_steps += 1;
         self.vinv_buffer = vinv_by_point;
+        if k_all > 0 {
+            self.border_stale = Some((weights.to_vec(), lambda));
+        }
         Ok(Some(LinearStep {
-            dc: self.image_corrections(&x),
+            dc: self.image_corrections(&x[..n]),
             dp,
-            dg: Vec::new(),
+            dg: x[n..].to_vec(),
             predicted,
             image_damping: lambda,
         }))
@@ -448,7 +536,7 @@ mod tests {
             m.step_tolerance = 1e-15;
             m.inexact_max_cg = 200;
             let inexact = m
-                .inexact_corrections(&evals, &weights, &v, lambda)
+                .inexact_corrections(&evals, &shared, &weights, &v, lambda)
                 .unwrap()
                 .expect("conjugate gradients converge");
             assert!(m.timings.cg_iterations > 2, "{:?}", m.timings);
@@ -479,6 +567,86 @@ mod tests {
                 assert_eq!(inexact.dc[3], [0.0; 9]);
                 assert_eq!((inexact.dc[0][2], inexact.dc[1][6]), (0.0, 0.0));
             }
+        }
+    }
+
+    /// The largest absolute value of `x`.
+    fn largest(x: impl Iterator<Item = f64>) -> f64 {
+        x.fold(0.0, |s, a| s.max(a.abs()))
+    }
+
+    #[test]
+    fn an_inexact_step_with_shared_parameters_solved_to_round_off_is_the_exact_step() {
+        use super::super::precision::tests::{block, camera};
+        use super::super::SharedPrior;
+        for priors in [false, true] {
+            let projector = camera(true, &[0, 3, 4, 6]);
+            let mut problem = block(&projector, true);
+            problem.fixed_parameters = vec![(2, 5)];
+            if priors {
+                // On the principal distance, 150: a weight the estimate can feel.
+                problem.shared_priors = vec![SharedPrior {
+                    index: 0,
+                    value: 150.5,
+                    ap: 2.0,
+                }];
+            }
+            let options = Options {
+                reweighting_tolerance: 0.1,
+                ..Options::default()
+            };
+            let mut m = SchurModel::new(problem, projector, &options, StepRule::LevenbergMarquardt)
+                .unwrap();
+            let n_components: usize = m.groups().iter().map(|g| g.components).sum();
+            let mut v = vec![0.0; n_components];
+            m.residuals(&mut v);
+            let evals = m.evaluate_slots(&m.problem.params, &m.problem.points);
+            let shared = m.evaluate_shared(&m.problem.params, &m.problem.points);
+            let n = m.groups().len();
+            let weights: Vec<f64> = (0..n).map(|k| 0.2 + (k % 7) as f64 * 0.3).collect();
+            let lambda = 1e-3;
+            let exact = m
+                .solve_corrections(&evals, &shared, &weights, &v, lambda)
+                .unwrap();
+            assert_eq!(exact.dg.len(), 4);
+            // The kept preconditioner is that of other weights and another damping.
+            let ones = vec![1.0; n];
+            m.solve_corrections(&evals, &shared, &ones, &v, 0.1)
+                .unwrap();
+            m.step_tolerance = 1e-15;
+            m.inexact_max_cg = 200;
+            let inexact = m
+                .inexact_corrections(&evals, &shared, &weights, &v, lambda)
+                .unwrap()
+                .expect("conjugate gradients converge");
+            assert!(m.timings.cg_iterations > 2, "{:?}", m.timings);
+            let scale = largest(exact.dc.iter().flatten().copied());
+            for (x, y) in exact.dc.iter().flatten().zip(inexact.dc.iter().flatten()) {
+                assert!(
+                    (x - y).abs() <= 1e-8 * scale,
+                    "priors {priors}: dc {x} vs {y}"
+                );
+            }
+            let scale = largest(exact.dp.iter().flatten().copied());
+            for (x, y) in exact.dp.iter().flatten().zip(inexact.dp.iter().flatten()) {
+                assert!(
+                    (x - y).abs() <= 1e-8 * scale,
+                    "priors {priors}: dp {x} vs {y}"
+                );
+            }
+            for (x, y) in exact.dg.iter().zip(&inexact.dg) {
+                assert!(
+                    (x - y).abs() <= 1e-8 * x.abs().max(1e-12),
+                    "priors {priors}: dg {x} vs {y}"
+                );
+            }
+            assert!(
+                (exact.predicted - inexact.predicted).abs() <= 1e-8 * exact.predicted,
+                "priors {priors}: predicted {} vs {}",
+                exact.predicted,
+                inexact.predicted
+            );
+            assert_eq!((inexact.dc[0], inexact.dc[2][5]), ([0.0; 6], 0.0));
         }
     }
 
@@ -542,7 +710,7 @@ mod tests {
             m.step_tolerance = 0.9;
             m.inexact_max_cg = 1;
             let step = m
-                .inexact_corrections(&evals, &weights, &v, lambda)
+                .inexact_corrections(&evals, &shared, &weights, &v, lambda)
                 .unwrap()
                 .expect("one iteration reaches a loose tolerance");
             let direct = linear_decrease(&m, &weights, &v, &step.dc, &step.dp);
@@ -556,7 +724,7 @@ mod tests {
             m.step_tolerance = 1e-15;
             m.inexact_max_cg = 200;
             let exact = m
-                .inexact_corrections(&evals, &weights, &v, lambda)
+                .inexact_corrections(&evals, &shared, &weights, &v, lambda)
                 .unwrap()
                 .unwrap();
             assert!(

@@ -401,7 +401,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use faer::linalg::solvers::DenseSolveCore;
     use faer::{Mat, Side};
 
@@ -413,7 +413,7 @@ mod tests {
     use crate::robust::{ErrorSummary, Model, Options};
 
     /// One calibrated camera for all images; `free` of its parameters are shared unknowns.
-    struct Calibrated {
+    pub(in crate::solve::schur) struct Calibrated {
         cal: Calibration,
         free: Vec<usize>,
     }
@@ -469,7 +469,7 @@ mod tests {
         }
     }
 
-    fn camera(distortion: bool, free: &[usize]) -> Calibrated {
+    pub(in crate::solve::schur) fn camera(distortion: bool, free: &[usize]) -> Calibrated {
         let mut cal = Calibration::new(FrameCamera {
             principal_distance: 150.0,
             x0: 0.0,
@@ -488,7 +488,7 @@ mod tests {
 
     /// Four images over nine points, the first image fixed, control on three points; with
     /// `perturb` the observations are perturbed so that the estimate is not exact.
-    fn block(projector: &Calibrated, perturb: bool) -> SchurProblem<6> {
+    pub(in crate::solve::schur) fn block(projector: &Calibrated, perturb: bool) -> SchurProblem<6> {
         let params = vec![
             [0.0, 0.0, 1000.0, 0.01, -0.02, 0.03],
             [600.0, 10.0, 1010.0, -0.02, 0.01, 0.0],
