@@ -77,6 +77,26 @@ impl ColmapProjector {
     }
 }
 
+/// d(x, y)/d(pose) and d(x, y)/d(point) from d(x, y)/d(camera-frame point), the rotation `r`
+/// and d(R X)/d(angle axis).
+#[allow(clippy::type_complexity)]
+fn pose_and_point_jacobians(
+    r: &[[f64; 3]; 3],
+    drx_dw: &[[f64; 3]; 3],
+    dxy_dp: &[[f64; 3]; 2],
+) -> ([[f64; 6]; 2], [[f64; 3]; 2]) {
+    let mut jc = [[0.0; 6]; 2];
+    let mut jx = [[0.0; 3]; 2];
+    for i in 0..2 {
+        for j in 0..3 {
+            jc[i][j] = (0..3).map(|m| dxy_dp[i][m] * drx_dw[m][j]).sum();
+            jc[i][3 + j] = dxy_dp[i][j];
+            jx[i][j] = (0..3).map(|m| dxy_dp[i][m] * r[m][j]).sum();
+        }
+    }
+    (jc, jx)
+}
+
 impl Projector<6> for ColmapProjector {
     type Frame = AngleAxisRotation;
 
@@ -111,15 +131,7 @@ impl Projector<6> for ColmapProjector {
         let (rx, drx_dw) = rot.rotate_with_jacobian(point);
         let p = [rx[0] + params[3], rx[1] + params[4], rx[2] + params[5]];
         let (xy, dxy_dp, _) = model.project_with_jacobians(k, &p);
-        let mut jc = [[0.0; 6]; 2];
-        let mut jx = [[0.0; 3]; 2];
-        for i in 0..2 {
-            for j in 0..3 {
-                jc[i][j] = (0..3).map(|m| dxy_dp[i][m] * drx_dw[m][j]).sum();
-                jc[i][3 + j] = dxy_dp[i][j];
-                jx[i][j] = (0..3).map(|m| dxy_dp[i][m] * r[m][j]).sum();
-            }
-        }
+        let (jc, jx) = pose_and_point_jacobians(r, &drx_dw, &dxy_dp);
         (xy, jc, jx)
     }
 
@@ -148,6 +160,26 @@ impl Projector<6> for ColmapProjector {
             values,
             self.cameras.iter_mut().map(|(_, k)| k.as_mut_slice()),
         );
+    }
+
+    fn project_in_with_all_jacobians(
+        &self,
+        rot: &AngleAxisRotation,
+        image: usize,
+        params: &[f64; 6],
+        point: &[f64; 3],
+    ) -> ([f64; 2], [[f64; 6]; 2], [[f64; 3]; 2], SharedJacobian) {
+        let camera = self.camera_of_image[image];
+        if !self.layout.is_free(camera) {
+            let (xy, jc, jx) = self.project_in_with_jacobians(rot, image, params, point);
+            return (xy, jc, jx, SharedJacobian::NONE);
+        }
+        let (model, k) = self.camera(image);
+        let (rx, drx_dw) = rot.rotate_with_jacobian(point);
+        let p = [rx[0] + params[3], rx[1] + params[4], rx[2] + params[5]];
+        let (xy, dxy_dp, dk) = model.project_with_jacobians(k, &p);
+        let (jc, jx) = pose_and_point_jacobians(&rot.r, &drx_dw, &dxy_dp);
+        (xy, jc, jx, self.layout.jacobian(camera, [&dk[0], &dk[1]]))
     }
 
     fn shared_jacobian_in(
@@ -316,6 +348,11 @@ mod tests {
         }
         // The shared intrinsics: every one of the eight, against central differences.
         let sj = proj.shared_jacobian(0, &c, &x);
+        // All three Jacobians in one go are the same numbers.
+        let frame = proj.frame(0, &c);
+        let (xy1, jc1, jx1, sj1) = proj.project_in_with_all_jacobians(&frame, 0, &c, &x);
+        assert_eq!((xy1, jc1, jx1), (xy, jc, jx));
+        assert_eq!((sj1.start, sj1.count, sj1.d), (sj.start, sj.count, sj.d));
         assert_eq!((sj.start, sj.count), (0, 8));
         let k0 = proj.shared_values();
         for j in 0..8 {

@@ -96,6 +96,20 @@ pub trait Projector<const B: usize>: Sync {
         let _ = (frame, image, params, point);
         SharedJacobian::NONE
     }
+    /// Image coordinates with all three Jacobians, in the image's frame: a model with shared
+    /// parameters may compute them in one go.
+    #[allow(clippy::type_complexity)]
+    fn project_in_with_all_jacobians(
+        &self,
+        frame: &Self::Frame,
+        image: usize,
+        params: &[f64; B],
+        point: &[f64; 3],
+    ) -> ([f64; 2], [[f64; B]; 2], [[f64; 3]; 2], SharedJacobian) {
+        let (xy, jc, jp) = self.project_in_with_jacobians(frame, image, params, point);
+        let shared = self.shared_jacobian_in(frame, image, params, point);
+        (xy, jc, jp, shared)
+    }
 }
 
 /// One image observation of the generic model.
@@ -342,6 +356,7 @@ pub struct SchurModel<const B: usize, P: Projector<B>> {
     timings: Timings,
     wy_buffer: Vec<([[f64; B]; 3], [[f64; 3]; B])>,
     eval_buffer: Vec<Eval<B>>,
+    shared_buffer: Vec<SharedJacobian>,
     block_buffer: Vec<f64>,
     /// V^-1 of each point from the last linear solve.
     vinv_buffer: Vec<[f64; 9]>,
@@ -654,6 +669,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             timings: Timings::default(),
             wy_buffer: Vec::new(),
             eval_buffer: Vec::new(),
+            shared_buffer: Vec::new(),
             block_buffer: Vec::new(),
             vinv_buffer: Vec::new(),
             n_shared,
@@ -783,6 +799,52 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 }
             })
             .collect_into_vec(evals);
+    }
+
+    /// [`Self::evaluate_slots_into`] and, with shared parameters, their Jacobians (slot order)
+    /// in the same pass.
+    fn evaluate_all_into(
+        &self,
+        params: &[[f64; B]],
+        points: &[[f64; 3]],
+        evals: &mut Vec<Eval<B>>,
+        shared: &mut Vec<SharedJacobian>,
+    ) {
+        if self.n_shared == 0 {
+            shared.clear();
+            self.evaluate_slots_into(params, points, evals);
+            return;
+        }
+        let obs = &self.problem.observations;
+        let frames = self.frames(params);
+        let n = self.slot_obs.len();
+        let zero = Eval {
+            v: [0.0; 2],
+            jc: [[0.0; B]; 2],
+            jp: [[0.0; 3]; 2],
+        };
+        evals.resize(n, zero);
+        shared.resize(n, SharedJacobian::NONE);
+        evals
+            .par_iter_mut()
+            .zip(shared.par_iter_mut())
+            .zip(self.slot_obs.par_iter())
+            .for_each(|((e, sh), &k)| {
+                let o = &obs[k as usize];
+                let image = o.image as usize;
+                let (xy, jc, jp, jg) = self.projector.project_in_with_all_jacobians(
+                    &frames[image],
+                    image,
+                    &params[image],
+                    &points[o.point as usize],
+                );
+                *e = Eval {
+                    v: [o.xy[0] - xy[0], o.xy[1] - xy[1]],
+                    jc,
+                    jp,
+                };
+                *sh = jg;
+            });
     }
 
     fn residuals_at(&self, params: &[[f64; B]], points: &[[f64; 3]], out: &mut [f64]) {
@@ -1594,9 +1656,15 @@ impl<const B: usize, P: Projector<B>> Model for SchurModel<B, P> {
         let t0 = Instant::now();
         // `residuals` holds those of the current estimate (the schedule keeps them current).
         let mut evals = std::mem::take(&mut self.eval_buffer);
-        self.evaluate_slots_into(&self.problem.params, &self.problem.points, &mut evals);
-        let outcome = self.step_from(&evals, t0, weights, p, residuals);
-        self.eval_buffer = evals;
+        let mut shared = std::mem::take(&mut self.shared_buffer);
+        self.evaluate_all_into(
+            &self.problem.params,
+            &self.problem.points,
+            &mut evals,
+            &mut shared,
+        );
+        let outcome = self.step_from(&evals, &shared, t0, weights, p, residuals);
+        (self.eval_buffer, self.shared_buffer) = (evals, shared);
         outcome
     }
 
@@ -1644,12 +1712,12 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
     fn step_from(
         &mut self,
         evals: &[Eval<B>],
+        shared: &[SharedJacobian],
         t0: Instant,
         weights: &[f64],
         p: &[f64],
         residuals: &mut [f64],
     ) -> Result<StepReport, ModelFailure> {
-        let shared = self.evaluate_shared(&self.problem.params, &self.problem.points);
         let shared_before = self.projector.shared_values();
         self.timings.evaluation += t0.elapsed().as_secs_f64();
         let before = self.weighted_ss(weights, residuals);
@@ -1662,13 +1730,13 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         for attempt in 0..=self.max_retries {
             // The first try of a reweighting step may be inexact; a retry forms the system.
             let inexact = if attempt == 0 && self.step_tolerance > 0.0 {
-                self.inexact_corrections(evals, &shared, weights, residuals, lambda)?
+                self.inexact_corrections(evals, shared, weights, residuals, lambda)?
             } else {
                 None
             };
             let solved = match inexact {
                 Some(step) => Ok(step),
-                None => self.solve_corrections(evals, &shared, weights, residuals, lambda),
+                None => self.solve_corrections(evals, shared, weights, residuals, lambda),
             };
             let step = match solved {
                 Ok(step) => step,
