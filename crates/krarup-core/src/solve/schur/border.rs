@@ -279,26 +279,32 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 continue;
             }
             let (s0, s1) = self.point_slots[i];
-            for s in s0..s1 {
-                let (e, sh) = (&evals[s], &shared[s]);
-                let w = weights[self.slot_obs[s] as usize];
-                let image = self.problem.observations[self.slot_obs[s] as usize].image as usize;
-                let free = self.free[image];
+            // The point's slots as slices; a fixed image's u32::MAX in `slot_free` has no column.
+            let free = &self.slot_free[s0..s1];
+            let slots = evals[s0..s1]
+                .iter()
+                .zip(&shared[s0..s1])
+                .zip(&self.slot_obs[s0..s1])
+                .zip(free);
+            for (((e, sh), &k), &f) in slots {
+                let w = weights[k as usize];
+                let column = (f != u32::MAX).then(|| f as usize * B..(f as usize + 1) * B);
                 for row in 0..2 {
-                    for a in 0..sh.count {
-                        let ga = w * sh.d[row][a];
+                    let d = &sh.d[row][..sh.count];
+                    for (a, &da) in d.iter().enumerate() {
+                        let ga = w * da;
                         let ia = sh.start + a;
                         bg[ia] += ga * e.v[row];
-                        for b in 0..sh.count {
-                            hgg[ia * k_all + sh.start + b] += ga * sh.d[row][b];
+                        let h_row = &mut hgg[ia * k_all + sh.start..][..sh.count];
+                        for (x, &db) in h_row.iter_mut().zip(d) {
+                            *x += ga * db;
                         }
                         for c in 0..3 {
                             hpg[ia][c] += ga * e.jp[row][c];
                         }
-                        if let Some(f) = free {
-                            let col = &mut scg[ia][f as usize * B..(f as usize + 1) * B];
-                            for (r, x) in col.iter_mut().enumerate() {
-                                *x += ga * e.jc[row][r];
+                        if let Some(column) = column.clone() {
+                            for (x, &j) in scg[ia][column].iter_mut().zip(&e.jc[row]) {
+                                *x += ga * j;
                             }
                         }
                     }
@@ -325,15 +331,14 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                     let hb = hpg[b];
                     corr[a * k_all + b] += t[0] * hb[0] + t[1] * hb[1] + t[2] * hb[2];
                 }
-                for s in s0..s1 {
-                    let image = self.problem.observations[self.slot_obs[s] as usize].image;
-                    let Some(f) = self.free[image as usize] else {
+                let column = &mut scg[a];
+                for (&f, (_, y)) in free.iter().zip(&wy[s0..s1]) {
+                    if f == u32::MAX {
                         continue;
-                    };
-                    let y = &wy[s].1;
-                    let col = &mut scg[a][f as usize * B..(f as usize + 1) * B];
-                    for (r, x) in col.iter_mut().enumerate() {
-                        *x -= y[r][0] * h[0] + y[r][1] * h[1] + y[r][2] * h[2];
+                    }
+                    let col = &mut column[f as usize * B..(f as usize + 1) * B];
+                    for (x, yr) in col.iter_mut().zip(y) {
+                        *x -= yr[0] * h[0] + yr[1] * h[1] + yr[2] * h[2];
                     }
                 }
             }
