@@ -328,6 +328,8 @@ pub struct SchurModel<const B: usize, P: Projector<B>> {
     point_order: Vec<u32>,
     /// Reduced-system index of each slot's image (`u32::MAX`: fixed image).
     slot_free: Vec<u32>,
+    /// The point of each slot (a lookup of the observation would be a cache miss per slot).
+    slot_point: Vec<u32>,
     /// Slots of each free image.
     image_slots: Lists,
     /// Control groups of each point.
@@ -562,6 +564,10 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 .map(|(p, &b)| (b, p as u32)),
         );
         let pair_slots: Vec<(u32, u32)> = pairs.iter().map(|p| (p.2, p.3)).collect();
+        let slot_point: Vec<u32> = slot_obs
+            .iter()
+            .map(|&k| problem.observations[k as usize].point)
+            .collect();
         let slot_free: Vec<u32> = (0..slot_obs.len())
             .map(|s| free[image_of_slot(s)].unwrap_or(u32::MAX))
             .collect();
@@ -666,6 +672,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             step_tolerance: 0.0,
             inexact_max_cg: inexact::INEXACT_MAX_CG,
             slot_free,
+            slot_point,
             timings: Timings::default(),
             wy_buffer: Vec::new(),
             eval_buffer: Vec::new(),
@@ -1086,8 +1093,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
     ) -> Result<LinearStep<B>, ModelFailure> {
         let t0 = Instant::now();
         let slot_weight = |s: usize| weights[self.slot_obs[s] as usize];
-        let point_of_slot =
-            |s: usize| self.problem.observations[self.slot_obs[s] as usize].point as usize;
+        let point_of_slot = |s: usize| self.slot_point[s] as usize;
         let (vinv, bpt, vdiag) = self.point_blocks(evals, weights, v, lambda)?;
         // Per slot: W = w Jc^T Jp (B x 3) and Y = W V^-1.
         // Buffers kept from step to step: allocating them anew costs page faults.
@@ -1257,12 +1263,11 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                         }
                     }
                 }
-                for s in s0..s1 {
-                    let image = self.problem.observations[self.slot_obs[s] as usize].image as usize;
-                    if self.free[image].is_none() {
+                for (s, &f) in (s0..s1).zip(&self.slot_free[s0..s1]) {
+                    if f == u32::MAX {
                         continue;
                     }
-                    let d = &dc[image];
+                    let d = &x[f as usize * B..(f as usize + 1) * B];
                     let w = &wy[s].0;
                     for (c, rc) in r.iter_mut().enumerate() {
                         *rc -= (0..B).map(|a| w[c][a] * d[a]).sum::<f64>();
