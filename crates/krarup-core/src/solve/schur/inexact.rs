@@ -498,18 +498,17 @@ mod tests {
         .unwrap()
     }
 
-    /// The model of `model(extras)` with its residuals, Jacobians and uneven weights.
+    /// The model `m` with its residuals, Jacobians and uneven weights.
     #[allow(clippy::type_complexity)]
-    fn linearised(
-        extras: bool,
+    fn linearise<const B: usize, P: Projector<B>>(
+        m: SchurModel<B, P>,
     ) -> (
-        SchurModel<9, BalProjector>,
+        SchurModel<B, P>,
         Vec<f64>,
-        Vec<super::Eval<9>>,
+        Vec<super::Eval<B>>,
         Vec<super::super::SharedJacobian>,
         Vec<f64>,
     ) {
-        let m = model(extras);
         let n_components: usize = m.groups().iter().map(|g| g.components).sum();
         let mut v = vec![0.0; n_components];
         m.residuals(&mut v);
@@ -520,59 +519,82 @@ mod tests {
         (m, v, evals, shared, weights)
     }
 
+    /// The model of `model(extras)`, linearised.
+    #[allow(clippy::type_complexity)]
+    fn linearised(
+        extras: bool,
+    ) -> (
+        SchurModel<9, BalProjector>,
+        Vec<f64>,
+        Vec<super::Eval<9>>,
+        Vec<super::super::SharedJacobian>,
+        Vec<f64>,
+    ) {
+        linearise(model(extras))
+    }
+
+    /// The largest absolute value of `x`.
+    fn largest<'a>(x: impl Iterator<Item = &'a f64>) -> f64 {
+        x.fold(0.0, |s, a| s.max(a.abs()))
+    }
+
+    /// The formed step of `m` and its inexact step solved to round-off (preconditioned by the
+    /// system of other weights and another damping), checked to be the same: the corrections
+    /// of the images, the points and the shared parameters, and the predicted decrease.
+    fn exact_and_inexact<const B: usize, P: Projector<B>>(
+        m: SchurModel<B, P>,
+        case: &str,
+    ) -> (super::LinearStep<B>, super::LinearStep<B>) {
+        let (mut m, v, evals, shared, weights) = linearise(m);
+        let n = m.groups().len();
+        let lambda = 1e-3;
+        let exact = m
+            .solve_corrections(&evals, &shared, &weights, &v, lambda)
+            .unwrap();
+        let ones = vec![1.0; n];
+        m.solve_corrections(&evals, &shared, &ones, &v, 0.1)
+            .unwrap();
+        m.step_tolerance = 1e-15;
+        m.inexact_max_cg = 200;
+        let inexact = m
+            .inexact_corrections(&evals, &shared, &weights, &v, lambda)
+            .unwrap()
+            .expect("conjugate gradients converge");
+        assert!(m.timings.cg_iterations > 2, "{case}: {:?}", m.timings);
+        let scale = largest(exact.dc.iter().flatten());
+        for (x, y) in exact.dc.iter().flatten().zip(inexact.dc.iter().flatten()) {
+            assert!((x - y).abs() <= 1e-8 * scale, "{case}: dc {x} vs {y}");
+        }
+        let scale = largest(exact.dp.iter().flatten());
+        for (x, y) in exact.dp.iter().flatten().zip(inexact.dp.iter().flatten()) {
+            assert!((x - y).abs() <= 1e-8 * scale, "{case}: dp {x} vs {y}");
+        }
+        // Shared parameters of very different scales: each to its own.
+        assert_eq!(exact.dg.len(), inexact.dg.len());
+        for (x, y) in exact.dg.iter().zip(&inexact.dg) {
+            assert!(
+                (x - y).abs() <= 1e-8 * x.abs().max(1e-12),
+                "{case}: dg {x} vs {y}"
+            );
+        }
+        assert!(
+            (exact.predicted - inexact.predicted).abs() <= 1e-8 * exact.predicted,
+            "{case}: predicted {} vs {}",
+            exact.predicted,
+            inexact.predicted
+        );
+        (exact, inexact)
+    }
+
     #[test]
     fn an_inexact_step_solved_to_round_off_is_the_exact_step() {
         for extras in [false, true] {
-            let (mut m, v, evals, shared, weights) = linearised(extras);
-            let n = m.groups().len();
-            let lambda = 1e-3;
-            let exact = m
-                .solve_corrections(&evals, &shared, &weights, &v, lambda)
-                .unwrap();
-            // The kept preconditioner is that of other weights and another damping.
-            let ones = vec![1.0; n];
-            m.solve_corrections(&evals, &shared, &ones, &v, 0.1)
-                .unwrap();
-            m.step_tolerance = 1e-15;
-            m.inexact_max_cg = 200;
-            let inexact = m
-                .inexact_corrections(&evals, &shared, &weights, &v, lambda)
-                .unwrap()
-                .expect("conjugate gradients converge");
-            assert!(m.timings.cg_iterations > 2, "{:?}", m.timings);
-            let close = |a: f64, b: f64, scale: f64| (a - b).abs() <= 1e-8 * scale;
-            let dc_scale = exact
-                .dc
-                .iter()
-                .flatten()
-                .fold(0.0f64, |s, x| s.max(x.abs()));
-            for (a, b) in exact.dc.iter().flatten().zip(inexact.dc.iter().flatten()) {
-                assert!(close(*a, *b, dc_scale), "extras {extras}: dc {a} vs {b}");
-            }
-            let dp_scale = exact
-                .dp
-                .iter()
-                .flatten()
-                .fold(0.0f64, |s, x| s.max(x.abs()));
-            for (a, b) in exact.dp.iter().flatten().zip(inexact.dp.iter().flatten()) {
-                assert!(close(*a, *b, dp_scale), "extras {extras}: dp {a} vs {b}");
-            }
-            assert!(
-                close(exact.predicted, inexact.predicted, exact.predicted),
-                "extras {extras}: predicted {} vs {}",
-                exact.predicted,
-                inexact.predicted
-            );
+            let (_, inexact) = exact_and_inexact(model(extras), &format!("extras {extras}"));
             if extras {
                 assert_eq!(inexact.dc[3], [0.0; 9]);
                 assert_eq!((inexact.dc[0][2], inexact.dc[1][6]), (0.0, 0.0));
             }
         }
-    }
-
-    /// The largest absolute value of `x`.
-    fn largest(x: impl Iterator<Item = f64>) -> f64 {
-        x.fold(0.0, |s, a| s.max(a.abs()))
     }
 
     #[test]
@@ -595,57 +617,11 @@ mod tests {
                 reweighting_tolerance: 0.1,
                 ..Options::default()
             };
-            let mut m = SchurModel::new(problem, projector, &options, StepRule::LevenbergMarquardt)
+            let m = SchurModel::new(problem, projector, &options, StepRule::LevenbergMarquardt)
                 .unwrap();
-            let n_components: usize = m.groups().iter().map(|g| g.components).sum();
-            let mut v = vec![0.0; n_components];
-            m.residuals(&mut v);
-            let evals = m.evaluate_slots(&m.problem.params, &m.problem.points);
-            let shared = m.evaluate_shared(&m.problem.params, &m.problem.points);
-            let n = m.groups().len();
-            let weights: Vec<f64> = (0..n).map(|k| 0.2 + (k % 7) as f64 * 0.3).collect();
-            let lambda = 1e-3;
-            let exact = m
-                .solve_corrections(&evals, &shared, &weights, &v, lambda)
-                .unwrap();
+            let (exact, inexact) = exact_and_inexact(m, &format!("priors {priors}"));
             assert_eq!(exact.dg.len(), 4);
-            // The kept preconditioner is that of other weights and another damping.
-            let ones = vec![1.0; n];
-            m.solve_corrections(&evals, &shared, &ones, &v, 0.1)
-                .unwrap();
-            m.step_tolerance = 1e-15;
-            m.inexact_max_cg = 200;
-            let inexact = m
-                .inexact_corrections(&evals, &shared, &weights, &v, lambda)
-                .unwrap()
-                .expect("conjugate gradients converge");
-            assert!(m.timings.cg_iterations > 2, "{:?}", m.timings);
-            let scale = largest(exact.dc.iter().flatten().copied());
-            for (x, y) in exact.dc.iter().flatten().zip(inexact.dc.iter().flatten()) {
-                assert!(
-                    (x - y).abs() <= 1e-8 * scale,
-                    "priors {priors}: dc {x} vs {y}"
-                );
-            }
-            let scale = largest(exact.dp.iter().flatten().copied());
-            for (x, y) in exact.dp.iter().flatten().zip(inexact.dp.iter().flatten()) {
-                assert!(
-                    (x - y).abs() <= 1e-8 * scale,
-                    "priors {priors}: dp {x} vs {y}"
-                );
-            }
-            for (x, y) in exact.dg.iter().zip(&inexact.dg) {
-                assert!(
-                    (x - y).abs() <= 1e-8 * x.abs().max(1e-12),
-                    "priors {priors}: dg {x} vs {y}"
-                );
-            }
-            assert!(
-                (exact.predicted - inexact.predicted).abs() <= 1e-8 * exact.predicted,
-                "priors {priors}: predicted {} vs {}",
-                exact.predicted,
-                inexact.predicted
-            );
+            // Image 0 is fixed, parameter 5 of image 2 held.
             assert_eq!((inexact.dc[0], inexact.dc[2][5]), ([0.0; 6], 0.0));
         }
     }
