@@ -118,3 +118,22 @@ def test_bad_camera_keys_name_the_field(distorted, tmp_path, line, field, words)
         krarup.read_project(folder)
     msg = str(e.value)
     assert "project.toml" in msg and field in msg and words in msg, msg
+
+
+def test_inexact_reweighting_steps_with_self_calibration(distorted):
+    """Projects factorise every step by default; asked for inexact reweighting steps, a block
+    with self-calibration solves them by conjugate gradients over the images' and the camera
+    parameters (with a datum: Gauss-Newton steps). Same flags, sigma0 and estimates as the
+    formed steps, and the same standard deviations (formed once more after the last step)."""
+    project = krarup.read_project(distorted)
+    formed = krarup.adjust(project)
+    inexact = krarup.adjust(project, settings={"reweighting_tolerance": 0.1})
+    assert formed.timings["inexact_steps"] == 0
+    assert inexact.timings["inexact_steps"] > 0
+    assert inexact.status == formed.status == "converged"
+    assert flagged(inexact) == flagged(formed)
+    assert inexact.sigma0 == pytest.approx(formed.sigma0, rel=1e-3)
+    for a, b in zip(inexact.cameras, formed.cameras, strict=True):
+        assert a["parameter"] == b["parameter"]
+        assert abs(a["value"] - b["value"]) < 0.01 * b["sd"], (a, b)
+        assert a["sd"] == pytest.approx(b["sd"], rel=1e-3), (a, b)
