@@ -713,11 +713,12 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
     /// step's own.
     pub fn shared_cofactors(&mut self) -> Option<&[f64]> {
         if let Some((weights, lambda)) = self.border_stale.take() {
-            let evals = self.evaluate_slots(&self.problem.params, &self.problem.points);
-            let shared = self.evaluate_shared(&self.problem.params, &self.problem.points);
+            let (mut evals, mut shared) = (Vec::new(), Vec::new());
+            let (params, points) = (&self.problem.params, &self.problem.points);
+            self.evaluate_all_into(params, points, &mut evals, &mut shared);
+            // The cofactors do not depend on the residuals.
             let n_components = self.groups.iter().map(|g| g.components).sum();
-            let mut v = vec![0.0; n_components];
-            self.residuals(&mut v);
+            let v = vec![0.0; n_components];
             let formed = [lambda.min(LAMBDA_FLOOR), lambda].iter().any(|&l| {
                 self.solve_corrections(&evals, &shared, &weights, &v, l)
                     .is_ok()
