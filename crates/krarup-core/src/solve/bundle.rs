@@ -83,6 +83,10 @@ impl Projector<6> for FrameProjector {
         self.layout.count()
     }
 
+    fn shared_width(&self) -> usize {
+        self.layout.width()
+    }
+
     fn shared_names(&self) -> Vec<String> {
         self.layout
             .names(&self.names, |_, k| PARAMETER_NAMES[k].to_string())

@@ -144,6 +144,10 @@ impl Projector<6> for ColmapProjector {
         self.layout.count()
     }
 
+    fn shared_width(&self) -> usize {
+        self.layout.width()
+    }
+
     fn shared_names(&self) -> Vec<String> {
         let ids: Vec<String> = self.ids.iter().map(|id| id.to_string()).collect();
         self.layout

@@ -20,7 +20,7 @@ use crate::robust::{
     StepReport,
 };
 pub use approximate::{Approximation, SAMPLE_SEED};
-pub use border::{SharedJacobian, SharedLayout, SharedPrior};
+pub use border::{SharedJacobian, SharedLayout, SharedPrior, SharedRows};
 pub use precision::Cofactors;
 
 /// The least Levenberg-Marquardt damping a step is given.
@@ -71,6 +71,11 @@ pub trait Projector<const B: usize>: Sync {
     /// Names of the shared parameters, for messages and results.
     fn shared_names(&self) -> Vec<String> {
         Vec::new()
+    }
+    /// The most shared parameters one observation depends on (the columns the slots' shared
+    /// Jacobians are stored with).
+    fn shared_width(&self) -> usize {
+        self.shared_count().min(border::MAX_SHARED)
     }
     /// Current values of the shared parameters.
     fn shared_values(&self) -> Vec<f64> {
@@ -358,7 +363,7 @@ pub struct SchurModel<const B: usize, P: Projector<B>> {
     timings: Timings,
     wy_buffer: Vec<([[f64; B]; 3], [[f64; 3]; B])>,
     eval_buffer: Vec<Eval<B>>,
-    shared_buffer: Vec<SharedJacobian>,
+    shared_buffer: SharedRows,
     block_buffer: Vec<f64>,
     /// V^-1 of each point from the last linear solve.
     vinv_buffer: Vec<[f64; 9]>,
@@ -676,7 +681,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             timings: Timings::default(),
             wy_buffer: Vec::new(),
             eval_buffer: Vec::new(),
-            shared_buffer: Vec::new(),
+            shared_buffer: SharedRows::default(),
             block_buffer: Vec::new(),
             vinv_buffer: Vec::new(),
             n_shared,
@@ -713,7 +718,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
     /// step's own.
     pub fn shared_cofactors(&mut self) -> Option<&[f64]> {
         if let Some((weights, lambda)) = self.border_stale.take() {
-            let (mut evals, mut shared) = (Vec::new(), Vec::new());
+            let (mut evals, mut shared) = (Vec::new(), SharedRows::default());
             let (params, points) = (&self.problem.params, &self.problem.points);
             self.evaluate_all_into(params, points, &mut evals, &mut shared);
             // The cofactors do not depend on the residuals.
@@ -816,7 +821,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         params: &[[f64; B]],
         points: &[[f64; 3]],
         evals: &mut Vec<Eval<B>>,
-        shared: &mut Vec<SharedJacobian>,
+        shared: &mut SharedRows,
     ) {
         if self.n_shared == 0 {
             shared.clear();
@@ -832,27 +837,23 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             jp: [[0.0; 3]; 2],
         };
         evals.resize(n, zero);
-        shared.resize(n, SharedJacobian::NONE);
-        evals
-            .par_iter_mut()
-            .zip(shared.par_iter_mut())
-            .zip(self.slot_obs.par_iter())
-            .for_each(|((e, sh), &k)| {
-                let o = &obs[k as usize];
-                let image = o.image as usize;
-                let (xy, jc, jp, jg) = self.projector.project_in_with_all_jacobians(
-                    &frames[image],
-                    image,
-                    &params[image],
-                    &points[o.point as usize],
-                );
-                *e = Eval {
-                    v: [o.xy[0] - xy[0], o.xy[1] - xy[1]],
-                    jc,
-                    jp,
-                };
-                *sh = jg;
-            });
+        // One projection per slot gives its Eval and its shared Jacobian.
+        shared.fill_along(self.projector.shared_width(), evals, |s, e| {
+            let o = &obs[self.slot_obs[s] as usize];
+            let image = o.image as usize;
+            let (xy, jc, jp, jg) = self.projector.project_in_with_all_jacobians(
+                &frames[image],
+                image,
+                &params[image],
+                &points[o.point as usize],
+            );
+            *e = Eval {
+                v: [o.xy[0] - xy[0], o.xy[1] - xy[1]],
+                jc,
+                jp,
+            };
+            jg
+        });
     }
 
     fn residuals_at(&self, params: &[[f64; B]], points: &[[f64; 3]], out: &mut [f64]) {
@@ -1087,7 +1088,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
     fn solve_corrections(
         &mut self,
         evals: &[Eval<B>],
-        shared: &[SharedJacobian],
+        shared: &SharedRows,
         weights: &[f64],
         v: &[f64],
         lambda: f64,
@@ -1252,7 +1253,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 if !dg.is_empty() {
                     // Hpg dg: each slot's image shift from the shared corrections.
                     for s in s0..s1 {
-                        let sh = &shared[s];
+                        let sh = shared.row(s);
                         let w = slot_weight(s);
                         let mut t = [0.0; 2];
                         for (row, tr) in t.iter_mut().enumerate() {
@@ -1718,7 +1719,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
     fn step_from(
         &mut self,
         evals: &[Eval<B>],
-        shared: &[SharedJacobian],
+        shared: &SharedRows,
         t0: Instant,
         weights: &[f64],
         p: &[f64],

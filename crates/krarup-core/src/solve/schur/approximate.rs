@@ -15,7 +15,7 @@
 use super::super::reduced::SparseVector;
 use super::super::small::times3;
 use super::precision::{centre_reliability, Cofactors, ComponentRedundancy};
-use super::{Eval, Projector, SchurModel, SharedJacobian};
+use super::{Eval, Projector, SchurModel, SharedRows};
 use crate::robust::{ErrorSummary, ModelFailure, Status};
 
 /// The seed of the sample of image groups whose exact redundancy numbers are computed.
@@ -234,7 +234,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         &mut self,
         weights: &[f64],
         evals: &[Eval<B>],
-        shared: &[SharedJacobian],
+        shared: &SharedRows,
         images_q: &[[[f64; B]; B]],
         redundancy: &[f64],
         sample: usize,
@@ -363,7 +363,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         &self,
         weights: &[f64],
         evals: &[Eval<B>],
-        shared: &[SharedJacobian],
+        shared: &SharedRows,
         own: Option<(usize, usize)>,
         slot: usize,
         jp: [f64; 3],
@@ -390,7 +390,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             // Hgp V^-1 a_p, then a_g.
             let mut hgp = vec![[0.0; 3]; self.n_shared];
             for s in s0..s1 {
-                let (sh, e) = (&shared[s], &evals[s]);
+                let (sh, e) = (shared.row(s), &evals[s]);
                 let w = weights[self.slot_obs[s] as usize];
                 for r in 0..2 {
                     for a in 0..sh.count {
@@ -405,7 +405,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 *t = -(h[0] * g[0] + h[1] * g[1] + h[2] * g[2]);
             }
             if let Some((own, row)) = own {
-                let sh = &shared[own];
+                let sh = shared.row(own);
                 for a in 0..sh.count {
                     tg[sh.start + a] += sh.d[row][a];
                 }

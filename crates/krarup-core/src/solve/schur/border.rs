@@ -34,6 +34,94 @@ impl SharedJacobian {
     };
 }
 
+/// Every slot's shared Jacobian, with as many columns as the widest camera has: a record of
+/// [`MAX_SHARED`] columns (368 bytes) would be written by each evaluation and read whole by
+/// every pass over the slots, while a COLMAP camera has at most 8 parameters.
+#[derive(Debug, Clone, Default)]
+pub struct SharedRows {
+    width: usize,
+    start: Vec<u32>,
+    count: Vec<u32>,
+    /// Per slot the row of x, then the row of y, `width` values each.
+    d: Vec<f64>,
+}
+
+/// One slot's shared Jacobian, borrowed from [`SharedRows`]: `d[row]` has `count` values.
+#[derive(Debug, Clone, Copy)]
+pub struct SharedRow<'a> {
+    /// First shared index.
+    pub start: usize,
+    /// Number of shared parameters (contiguous).
+    pub count: usize,
+    /// d(x, y) / d(shared).
+    pub d: [&'a [f64]; 2],
+}
+
+impl SharedRows {
+    /// Slot `s`'s shared Jacobian, `None` past the end (and always without shared parameters).
+    #[inline(always)]
+    pub fn get(&self, s: usize) -> Option<SharedRow<'_>> {
+        let (&start, &count) = (self.start.get(s)?, self.count.get(s)?);
+        let (w, c) = (self.width, count as usize);
+        let d = &self.d[2 * w * s..2 * w * (s + 1)];
+        Some(SharedRow {
+            start: start as usize,
+            count: c,
+            d: [&d[..c], &d[w..w + c]],
+        })
+    }
+
+    /// Slot `s`'s shared Jacobian; `s` must be a slot.
+    #[inline(always)]
+    pub fn row(&self, s: usize) -> SharedRow<'_> {
+        self.get(s).expect("a slot of the shared Jacobians")
+    }
+
+    /// The shared Jacobians of slots `range`.
+    pub fn rows(&self, range: std::ops::Range<usize>) -> impl Iterator<Item = SharedRow<'_>> {
+        range.map(|s| self.row(s))
+    }
+
+    /// One slot per item of `along`, `width` columns each, filled in parallel by
+    /// `fill(slot, item)`, which may also write its item (the slot's other Jacobians). A
+    /// Jacobian wider than `width` would be a projector's error; it is cut to `width` rather
+    /// than read past.
+    pub fn fill_along<T: Send>(
+        &mut self,
+        width: usize,
+        along: &mut [T],
+        fill: impl Fn(usize, &mut T) -> SharedJacobian + Sync + Send,
+    ) {
+        let (n, width) = (along.len(), width.clamp(1, MAX_SHARED));
+        self.width = width;
+        self.start.resize(n, 0);
+        self.count.resize(n, 0);
+        self.d.resize(2 * width * n, 0.0);
+        self.start
+            .par_iter_mut()
+            .zip(self.count.par_iter_mut())
+            .zip(self.d.par_chunks_mut(2 * width))
+            .zip(along.par_iter_mut())
+            .enumerate()
+            .for_each(|(s, (((start, count), d), item))| {
+                let j = fill(s, item);
+                debug_assert!(j.count <= width, "shared Jacobian wider than its store");
+                let c = j.count.min(width);
+                (*start, *count) = (j.start as u32, c as u32);
+                let (d0, d1) = d.split_at_mut(width);
+                d0[..c].copy_from_slice(&j.d[0][..c]);
+                d1[..c].copy_from_slice(&j.d[1][..c]);
+            });
+    }
+
+    /// No slots (no shared parameters).
+    pub fn clear(&mut self) {
+        self.start.clear();
+        self.count.clear();
+        self.d.clear();
+    }
+}
+
 /// Which parameters of each camera are shared unknowns: per camera its free parameter
 /// indices (into the camera's own parameter list) and its first shared index.
 #[derive(Debug, Clone, Default)]
@@ -108,6 +196,11 @@ impl SharedLayout {
         out
     }
 
+    /// The most shared parameters of one camera (the columns of a shared Jacobian).
+    pub fn width(&self) -> usize {
+        self.free.iter().map(|(f, _)| f.len()).max().unwrap_or(0)
+    }
+
     /// Whether `camera` has free parameters.
     pub fn is_free(&self, camera: usize) -> bool {
         !self.free[camera].0.is_empty()
@@ -160,29 +253,25 @@ type SlotProducts<const B: usize> = [([[f64; B]; 3], [[f64; 3]; B])];
 
 impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
     /// The shared Jacobian of every slot.
-    pub(super) fn evaluate_shared(
-        &self,
-        params: &[[f64; B]],
-        points: &[[f64; 3]],
-    ) -> Vec<SharedJacobian> {
+    pub(super) fn evaluate_shared(&self, params: &[[f64; B]], points: &[[f64; 3]]) -> SharedRows {
+        let mut shared = SharedRows::default();
         if self.n_shared == 0 {
-            return Vec::new();
+            return shared;
         }
         let obs = &self.problem.observations;
         let frames = self.frames(params);
-        self.slot_obs
-            .par_iter()
-            .map(|&k| {
-                let o = &obs[k as usize];
-                let image = o.image as usize;
-                self.projector.shared_jacobian_in(
-                    &frames[image],
-                    image,
-                    &params[image],
-                    &points[o.point as usize],
-                )
-            })
-            .collect()
+        let mut slots = vec![(); self.slot_obs.len()];
+        shared.fill_along(self.projector.shared_width(), &mut slots, |s, _| {
+            let o = &obs[self.slot_obs[s] as usize];
+            let image = o.image as usize;
+            self.projector.shared_jacobian_in(
+                &frames[image],
+                image,
+                &params[image],
+                &points[o.point as usize],
+            )
+        });
+        shared
     }
 
     /// Hgg, Hcg and Hpg accumulated, the points eliminated; in fixed chunks of points, added in
@@ -191,7 +280,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
     pub(super) fn border_system(
         &self,
         evals: &[Eval<B>],
-        shared: &[SharedJacobian],
+        shared: &SharedRows,
         weights: &[f64],
         v: &[f64],
         lambda: f64,
@@ -256,7 +345,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         &self,
         points: std::ops::Range<usize>,
         evals: &[Eval<B>],
-        shared: &[SharedJacobian],
+        shared: &SharedRows,
         weights: &[f64],
         vinv: &[[f64; 9]],
         bpt: &[[f64; 3]],
@@ -283,7 +372,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             let free = &self.slot_free[s0..s1];
             let slots = evals[s0..s1]
                 .iter()
-                .zip(&shared[s0..s1])
+                .zip(shared.rows(s0..s1))
                 .zip(&self.slot_obs[s0..s1])
                 .zip(free);
             for (((e, sh), &k), &f) in slots {
@@ -451,4 +540,45 @@ pub(super) fn solve_bordered(
         .map(|i| inv[(i / k_all, i % k_all)])
         .collect();
     Ok((dc, dg, BorderSolution { z, m_inv }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{SharedJacobian, SharedRows};
+
+    #[test]
+    fn shared_rows_keep_each_slots_own_columns() {
+        // Cameras of 0, 2 and 3 shared parameters in a store of width 3.
+        let jacobian = |s: usize| {
+            let mut j = SharedJacobian {
+                start: 10 * s,
+                count: s,
+                ..SharedJacobian::NONE
+            };
+            for a in 0..s {
+                j.d[0][a] = (s * 100 + a) as f64;
+                j.d[1][a] = -((s * 100 + a) as f64);
+            }
+            j
+        };
+        let mut rows = SharedRows::default();
+        let mut slots = vec![0usize; 4];
+        rows.fill_along(3, &mut slots, |s, item| {
+            *item = s + 1;
+            jacobian(s)
+        });
+        assert_eq!(slots, [1, 2, 3, 4]);
+        for s in 0..4 {
+            let want = jacobian(s);
+            let row = rows.get(s).unwrap();
+            let count = s.min(3);
+            assert_eq!((row.start, row.count), (want.start, count));
+            assert_eq!(row.d[0], &want.d[0][..count]);
+            assert_eq!(row.d[1], &want.d[1][..count]);
+        }
+        // The widest slot fills its record; past the end there is none.
+        assert!(rows.get(4).is_none());
+        rows.clear();
+        assert!(rows.get(0).is_none());
+    }
 }

@@ -14,7 +14,7 @@
 use rayon::prelude::*;
 
 use super::super::small::times3;
-use super::{Eval, LinearStep, Projector, SchurModel, SharedJacobian};
+use super::{Eval, LinearStep, Projector, SchurModel, SharedRows};
 use crate::robust::ModelFailure;
 use std::time::Instant;
 
@@ -88,7 +88,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
     fn inexact_start(
         &self,
         evals: &[Eval<B>],
-        shared: &[SharedJacobian],
+        shared: &SharedRows,
         weights: &[f64],
         v: &[f64],
         lambda: f64,
@@ -227,7 +227,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
     pub(super) fn inexact_corrections(
         &mut self,
         evals: &[Eval<B>],
-        shared: &[SharedJacobian],
+        shared: &SharedRows,
         weights: &[f64],
         v: &[f64],
         lambda: f64,
@@ -506,7 +506,7 @@ mod tests {
         SchurModel<B, P>,
         Vec<f64>,
         Vec<super::Eval<B>>,
-        Vec<super::super::SharedJacobian>,
+        super::SharedRows,
         Vec<f64>,
     ) {
         let n_components: usize = m.groups().iter().map(|g| g.components).sum();
@@ -527,7 +527,7 @@ mod tests {
         SchurModel<9, BalProjector>,
         Vec<f64>,
         Vec<super::Eval<9>>,
-        Vec<super::super::SharedJacobian>,
+        super::SharedRows,
         Vec<f64>,
     ) {
         linearise(model(extras))

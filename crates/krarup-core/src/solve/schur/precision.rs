@@ -7,7 +7,7 @@
 use rayon::prelude::*;
 
 use super::approximate::Approximation;
-use super::{border, Eval, Projector, SchurModel, SharedJacobian};
+use super::{border, Eval, Projector, SchurModel, SharedRows};
 use crate::robust::{GroupInfo, ModelFailure, Status};
 
 /// Cofactors (inverse normal-equation blocks; times sigma0^2: covariances) and redundancy.
@@ -102,7 +102,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
     pub(super) fn linearise_for_cofactors(
         &mut self,
         weights: &[f64],
-    ) -> Result<(Vec<Eval<B>>, Vec<SharedJacobian>), ModelFailure> {
+    ) -> Result<(Vec<Eval<B>>, SharedRows), ModelFailure> {
         if self.problem.gauge_freedom > 0 {
             return Err(ModelFailure {
                 kind: Status::Singular,
@@ -124,7 +124,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         &self,
         weights: &[f64],
         evals: &[Eval<B>],
-        shared: &[SharedJacobian],
+        shared: &SharedRows,
         sinv: &[f64],
     ) -> Result<Cofactors<B>, ModelFailure> {
         let pattern = self.solver.pattern();
@@ -205,7 +205,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 if k_all > 0 {
                     let mut hgp = vec![[0.0; 3]; k_all];
                     for s in s0..s1 {
-                        let (sh, e) = (&shared[s], &evals[s]);
+                        let (sh, e) = (shared.row(s), &evals[s]);
                         let w = weights[self.slot_obs[s] as usize];
                         for row in 0..2 {
                             for a in 0..sh.count {
