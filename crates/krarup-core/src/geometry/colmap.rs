@@ -127,67 +127,77 @@ impl CameraModel {
         }
     }
 
+    /// The distortion parameters k1, k2, p1, p2 of `k` (zero where the model has none).
+    fn distortion_parameters(self, k: &[f64]) -> [f64; 4] {
+        let param = |i: usize| k.get(i).copied().unwrap_or(0.0);
+        match self {
+            CameraModel::SimplePinhole | CameraModel::Pinhole => [0.0; 4],
+            CameraModel::SimpleRadial => [param(0), 0.0, 0.0, 0.0],
+            CameraModel::Radial => [param(0), param(1), 0.0, 0.0],
+            CameraModel::OpenCv => [param(0), param(1), param(2), param(3)],
+        }
+    }
+
+    /// The distortion (du, dv) of normalized (u, v) alone (the residuals need no derivatives).
+    fn distortion_value(self, k: &[f64], u: f64, v: f64) -> [f64; 2] {
+        let [k1, k2, p1, p2] = self.distortion_parameters(k);
+        let (u2, uv, v2) = (u * u, u * v, v * v);
+        let r2 = u2 + v2;
+        let radial = k1 * r2 + k2 * r2 * r2;
+        [
+            u * radial + 2.0 * p1 * uv + p2 * (r2 + 2.0 * u2),
+            v * radial + 2.0 * p2 * uv + p1 * (r2 + 2.0 * v2),
+        ]
+    }
+
     /// The distortion (du, dv) of normalized (u, v), with d(du, dv)/d(u, v) and
     /// d(du, dv)/d(distortion parameters) (up to four).
     fn distortion(self, k: &[f64], u: f64, v: f64) -> ([f64; 2], [[f64; 2]; 2], [[f64; 4]; 2]) {
+        let [k1, k2, p1, p2] = self.distortion_parameters(k);
         let (u2, uv, v2) = (u * u, u * v, v * v);
         let r2 = u2 + v2;
-        let param = |i: usize| k.get(i).copied().unwrap_or(0.0);
-        match self {
-            CameraModel::SimplePinhole | CameraModel::Pinhole => {
-                ([0.0; 2], [[0.0; 2]; 2], [[0.0; 4]; 2])
-            }
-            CameraModel::SimpleRadial | CameraModel::Radial | CameraModel::OpenCv => {
-                let (k1, k2) = (param(0), param(1));
-                let (p1, p2) = if self == CameraModel::OpenCv {
-                    (param(2), param(3))
-                } else {
-                    (0.0, 0.0)
-                };
-                let k2 = if self == CameraModel::SimpleRadial {
-                    0.0
-                } else {
-                    k2
-                };
-                let radial = k1 * r2 + k2 * r2 * r2;
-                // d(radial)/du = (k1 + 2 k2 r2) 2u, likewise for v.
-                let dr = 2.0 * (k1 + 2.0 * k2 * r2);
-                let (dr_du, dr_dv) = (dr * u, dr * v);
-                let d = [
-                    u * radial + 2.0 * p1 * uv + p2 * (r2 + 2.0 * u2),
-                    v * radial + 2.0 * p2 * uv + p1 * (r2 + 2.0 * v2),
-                ];
-                let duv = [
-                    [
-                        radial + u * dr_du + 2.0 * p1 * v + 6.0 * p2 * u,
-                        u * dr_dv + 2.0 * p1 * u + 2.0 * p2 * v,
-                    ],
-                    [
-                        v * dr_du + 2.0 * p2 * v + 2.0 * p1 * u,
-                        radial + v * dr_dv + 2.0 * p2 * u + 6.0 * p1 * v,
-                    ],
-                ];
-                let mut dk = [[0.0; 4]; 2];
-                dk[0][0] = u * r2;
-                dk[1][0] = v * r2;
-                if self != CameraModel::SimpleRadial {
-                    dk[0][1] = u * r2 * r2;
-                    dk[1][1] = v * r2 * r2;
-                }
-                if self == CameraModel::OpenCv {
-                    dk[0][2] = 2.0 * uv;
-                    dk[1][2] = r2 + 2.0 * v2;
-                    dk[0][3] = r2 + 2.0 * u2;
-                    dk[1][3] = 2.0 * uv;
-                }
-                (d, duv, dk)
-            }
+        let radial = k1 * r2 + k2 * r2 * r2;
+        let d = self.distortion_value(k, u, v);
+        // d(radial)/du = (k1 + 2 k2 r2) 2u, likewise for v.
+        let dr = 2.0 * (k1 + 2.0 * k2 * r2);
+        let (dr_du, dr_dv) = (dr * u, dr * v);
+        let duv = [
+            [
+                radial + u * dr_du + 2.0 * p1 * v + 6.0 * p2 * u,
+                u * dr_dv + 2.0 * p1 * u + 2.0 * p2 * v,
+            ],
+            [
+                v * dr_du + 2.0 * p2 * v + 2.0 * p1 * u,
+                radial + v * dr_dv + 2.0 * p2 * u + 6.0 * p1 * v,
+            ],
+        ];
+        // The columns of the model's own parameters (k1; k1, k2; k1, k2, p1, p2).
+        let mut dk = [[0.0; 4]; 2];
+        if self != CameraModel::SimplePinhole && self != CameraModel::Pinhole {
+            dk[0][0] = u * r2;
+            dk[1][0] = v * r2;
         }
+        if self == CameraModel::Radial || self == CameraModel::OpenCv {
+            dk[0][1] = u * r2 * r2;
+            dk[1][1] = v * r2 * r2;
+        }
+        if self == CameraModel::OpenCv {
+            dk[0][2] = 2.0 * uv;
+            dk[1][2] = r2 + 2.0 * v2;
+            dk[0][3] = r2 + 2.0 * u2;
+            dk[1][3] = 2.0 * uv;
+        }
+        (d, duv, dk)
     }
 
     /// Pixel coordinates of the camera-frame point `p` with intrinsics `params`.
     pub fn project(self, params: &Intrinsics, p: &[f64; 3]) -> [f64; 2] {
-        self.project_with_jacobians(params, p).0
+        let l = self.layout();
+        let (fx, fy, cx, cy) = (params[l.fx], params[l.fy], params[l.cx], params[l.cy]);
+        let inv = 1.0 / p[2];
+        let (u, v) = (p[0] * inv, p[1] * inv);
+        let d = self.distortion_value(&params[l.distortion..], u, v);
+        [fx * (u + d[0]) + cx, fy * (v + d[1]) + cy]
     }
 
     /// Pixel coordinates with d/d(point) (2 x 3) and d/d(intrinsics) (2 x [`MAX_INTRINSICS`],
