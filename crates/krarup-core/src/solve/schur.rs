@@ -335,6 +335,9 @@ pub struct SchurModel<const B: usize, P: Projector<B>> {
     slot_free: Vec<u32>,
     /// The point of each slot (a lookup of the observation would be a cache miss per slot).
     slot_point: Vec<u32>,
+    /// The image and the observed coordinates of each slot, for the evaluations, which go
+    /// along the slots (point by point) while the observations are in the input's order.
+    slot_observed: Vec<(u32, [f64; 2])>,
     /// Slots of each free image.
     image_slots: Lists,
     /// Control groups of each point.
@@ -573,6 +576,13 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             .iter()
             .map(|&k| problem.observations[k as usize].point)
             .collect();
+        let slot_observed: Vec<(u32, [f64; 2])> = slot_obs
+            .iter()
+            .map(|&k| {
+                let o = &problem.observations[k as usize];
+                (o.image, o.xy)
+            })
+            .collect();
         let slot_free: Vec<u32> = (0..slot_obs.len())
             .map(|s| free[image_of_slot(s)].unwrap_or(u32::MAX))
             .collect();
@@ -678,6 +688,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             inexact_max_cg: inexact::INEXACT_MAX_CG,
             slot_free,
             slot_point,
+            slot_observed,
             timings: Timings::default(),
             wy_buffer: Vec::new(),
             eval_buffer: Vec::new(),
@@ -791,22 +802,21 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         points: &[[f64; 3]],
         evals: &mut Vec<Eval<B>>,
     ) {
-        let obs = &self.problem.observations;
         let frames = self.frames(params);
         evals.clear();
-        self.slot_obs
+        self.slot_observed
             .par_iter()
-            .map(|&k| {
-                let o = &obs[k as usize];
-                let image = o.image as usize;
+            .zip(self.slot_point.par_iter())
+            .map(|(&(image, observed), &point)| {
+                let image = image as usize;
                 let (xy, jc, jp) = self.projector.project_in_with_jacobians(
                     &frames[image],
                     image,
                     &params[image],
-                    &points[o.point as usize],
+                    &points[point as usize],
                 );
                 Eval {
-                    v: [o.xy[0] - xy[0], o.xy[1] - xy[1]],
+                    v: [observed[0] - xy[0], observed[1] - xy[1]],
                     jc,
                     jp,
                 }
@@ -828,7 +838,6 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             self.evaluate_slots_into(params, points, evals);
             return;
         }
-        let obs = &self.problem.observations;
         let frames = self.frames(params);
         let n = self.slot_obs.len();
         let zero = Eval {
@@ -839,16 +848,16 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         evals.resize(n, zero);
         // One projection per slot gives its Eval and its shared Jacobian.
         shared.fill_along(self.projector.shared_width(), evals, |s, e| {
-            let o = &obs[self.slot_obs[s] as usize];
-            let image = o.image as usize;
+            let (image, observed) = self.slot_observed[s];
+            let image = image as usize;
             let (xy, jc, jp, jg) = self.projector.project_in_with_all_jacobians(
                 &frames[image],
                 image,
                 &params[image],
-                &points[o.point as usize],
+                &points[self.slot_point[s] as usize],
             );
             *e = Eval {
-                v: [o.xy[0] - xy[0], o.xy[1] - xy[1]],
+                v: [observed[0] - xy[0], observed[1] - xy[1]],
                 jc,
                 jp,
             };

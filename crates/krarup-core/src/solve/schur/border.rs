@@ -258,17 +258,15 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         if self.n_shared == 0 {
             return shared;
         }
-        let obs = &self.problem.observations;
         let frames = self.frames(params);
         let mut slots = vec![(); self.slot_obs.len()];
         shared.fill_along(self.projector.shared_width(), &mut slots, |s, _| {
-            let o = &obs[self.slot_obs[s] as usize];
-            let image = o.image as usize;
+            let image = self.slot_observed[s].0 as usize;
             self.projector.shared_jacobian_in(
                 &frames[image],
                 image,
                 &params[image],
-                &points[o.point as usize],
+                &points[self.slot_point[s] as usize],
             )
         });
         shared
