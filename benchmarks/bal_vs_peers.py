@@ -352,6 +352,8 @@ def run_krarup(path: str, method: str, threads: int, settings: dict, repeat: int
     if method == "danish":
         gross = np.asarray(result.gross, dtype=bool)
         out["cost_kept"] = float(result.cost_kept)
+        if hasattr(result, "rms_kept"):
+            out["rms_kept_px"] = float(result.rms_kept)
         out["rejected"] = int(gross.sum())
         out["groups"] = int(gross.size)
         out["phases"] = [e.get("phase") for e in result.trace]
@@ -774,6 +776,9 @@ def print_robust(rows: list[tuple[str, dict]], base: dict | None) -> None:
                 f"flagged: p < flag_below; {r['status']}, sigma0 {r['sigma0']:.4g}, "
                 f"{krarup_check_text(r)}"
             )
+            if "rms_kept_px" in r:
+                note += f", RMS kept {r['rms_kept_px']:.4g} px"
+
         else:
             note = f"{r['rejected_rule']}; {r['termination']}"
             if "rejected_at_krarup_bound" in r:

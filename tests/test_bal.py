@@ -1,5 +1,6 @@
 """BAL problems: reading, least squares, the Danish method, export, errors."""
 
+import json
 import math
 from pathlib import Path
 
@@ -102,6 +103,18 @@ def test_danish_method_flags_the_outliers(tmp_path):
     assert {k for k, _ in planted} <= flagged
     assert len(flagged) <= len(planted) + 2
     assert danish.cost_kept < danish.cost
+    # Reprojection RMS: sqrt(mean |v|^2) per observation, from the residuals themselves.
+    squares = (danish.v**2).sum(axis=1)
+    assert danish.rms == pytest.approx(np.sqrt(squares.mean()), rel=1e-12)
+    assert danish.rms_kept == pytest.approx(np.sqrt(squares[~danish.gross].mean()), rel=1e-12)
+    # The kept observations carry the simulated noise alone (0.5 px per coordinate).
+    assert danish.rms_kept == pytest.approx(0.5 * np.sqrt(2.0), rel=0.15)
+    assert danish.rms > 2 * danish.rms_kept
+    written = danish.write(tmp_path / "results")
+    summary = json.loads((tmp_path / "results" / "summary.json").read_text())
+    assert any(str(f).endswith("summary.json") for f in written)
+    assert summary["image_rms"] == pytest.approx(danish.rms, rel=1e-12)
+    assert summary["image_rms_kept"] == pytest.approx(danish.rms_kept, rel=1e-12)
 
 
 def test_inexact_reweighting_steps_find_what_exact_steps_find(tmp_path):

@@ -329,6 +329,10 @@ def test_danish_method_flags_the_outliers_in_both_formats(tmp_path):
         assert {k for k, _ in planted} <= flagged
         assert len(flagged) <= len(planted) + 2
         assert danish.cost_kept < danish.cost
+        # Reprojection RMS of the kept observations: the simulated 0.5 px per coordinate.
+        kept = (danish.v[~danish.gross] ** 2).sum(axis=1)
+        assert danish.rms_kept == pytest.approx(np.sqrt(kept.mean()), rel=1e-12)
+        assert danish.rms_kept == pytest.approx(0.5 * np.sqrt(2.0), rel=0.15)
         g = danish.gross_errors[0]
         assert g["image"].startswith("img_") and int(g["point"]) % 3 == 1
         flags.append(flagged)

@@ -121,6 +121,11 @@ def _run_adjust(project_path, out, method, settings, threads, quiet, export=None
             f"image cost 0.5*sum(r^2): {result.cost:.6g}; over the kept observations: "
             f"{result.cost_kept:.6g}"
         )
+        unit = project.image_unit
+        print(
+            f"reprojection RMS: {result.rms:.4g} {unit}; over the kept observations: "
+            f"{result.rms_kept:.4g} {unit}"
+        )
     ran = result.status in ("converged", "not_converged")
     return (EXIT_OK if ran else EXIT_FAILED), result
 

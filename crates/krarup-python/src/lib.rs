@@ -419,6 +419,17 @@ impl PyResult_ {
     fn cost_kept(&self) -> f64 {
         self.outcome.image_cost(true)
     }
+    /// Reprojection RMS, sqrt(mean(v_x^2 + v_y^2)) over all image observations (image units;
+    /// NaN without any).
+    #[getter]
+    fn rms(&self) -> f64 {
+        self.outcome.image_rms(false)
+    }
+    /// The same over the image observations not flagged as gross errors.
+    #[getter]
+    fn rms_kept(&self) -> f64 {
+        self.outcome.image_rms(true)
+    }
     /// Write the adjusted input back in its own format (BAL: a BAL text file; COLMAP: the three
     /// files of the model, text or binary as read, into the folder `path`).
     fn export(&self, py: Python<'_>, path: PathBuf) -> PyResult<()> {

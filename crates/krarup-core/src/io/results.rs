@@ -172,6 +172,8 @@ pub fn write_results(
     summary.insert("unresolved_points".into(), json!(unresolved));
     summary.insert("image_cost".into(), finite(outcome.image_cost(false)));
     summary.insert("image_cost_kept".into(), finite(outcome.image_cost(true)));
+    summary.insert("image_rms".into(), finite(outcome.image_rms(false)));
+    summary.insert("image_rms_kept".into(), finite(outcome.image_rms(true)));
     summary.insert("length_scale".into(), json!(outcome.length_scale));
     summary.insert(
         "counts".into(),

@@ -431,11 +431,28 @@ impl Outcome {
     /// 0.5 times the sum of squared image residuals (image units), over all image groups, or
     /// over those not flagged as gross errors with `kept_only`.
     pub fn image_cost(&self, kept_only: bool) -> f64 {
+        self.image_squares(kept_only).0 * 0.5
+    }
+
+    /// Reprojection RMS (image units): the square root of the mean of v_x^2 + v_y^2 over the
+    /// image observations, or over those not flagged as gross errors when `kept_only`; NaN
+    /// when there are none.
+    pub fn image_rms(&self, kept_only: bool) -> f64 {
+        let (sum, n) = self.image_squares(kept_only);
+        if n == 0 {
+            f64::NAN
+        } else {
+            (sum / n as f64).sqrt()
+        }
+    }
+
+    /// Sum of v_x^2 + v_y^2 over the image groups (all, or those not flagged) and their count.
+    fn image_squares(&self, kept_only: bool) -> (f64, usize) {
         let a = &self.adjustment;
         (0..self.image_count())
             .filter(|&g| !(kept_only && a.gross[g]))
-            .map(|g| a.v(g).iter().map(|v| v * v).sum::<f64>())
-            .sum::<f64>()
-            * 0.5
+            .fold((0.0, 0), |(sum, n), g| {
+                (sum + a.v(g).iter().map(|v| v * v).sum::<f64>(), n + 1)
+            })
     }
 }
