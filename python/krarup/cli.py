@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import tempfile
 from pathlib import Path
@@ -121,9 +122,11 @@ def _run_adjust(project_path, out, method, settings, threads, quiet, export=None
             f"image cost 0.5*sum(r^2): {result.cost:.6g}; over the kept observations: "
             f"{result.cost_kept:.6g}"
         )
+    if not math.isnan(result.rms):
+        what = "image residual RMS" if project.format == "project" else "reprojection RMS"
         unit = project.image_unit
         print(
-            f"reprojection RMS: {result.rms:.4g} {unit}; over the kept observations: "
+            f"{what}: {result.rms:.4g} {unit}; over the kept observations: "
             f"{result.rms_kept:.4g} {unit}"
         )
     ran = result.status in ("converged", "not_converged")
