@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from helpers import planted_many_rays, rows, truth_of
 
 import krarup
@@ -59,6 +60,12 @@ def test_adjust(standard_block, tmp_path):
         assert re.search(rf"^\s+{g['kind']}\s+{where}\s+u =", done.stdout, re.M), where
     for name in summary["unresolved_points"]:
         assert name in done.stdout.split("unresolved:")[-1]
+    m = re.search(
+        r"^image residual RMS: (\S+) mm; over the kept observations: (\S+) mm$", done.stdout, re.M
+    )
+    assert m, done.stdout
+    assert float(m[1]) == pytest.approx(summary["image_rms"], rel=1e-3)
+    assert float(m[2]) == pytest.approx(summary["image_rms_kept"], rel=1e-3)
     found = {(g["kind"], g["image"], g["point"]) for g in rows(out / "gross_errors.csv")}
     assert planted_many_rays(truth_of(standard_block)) <= found
 
