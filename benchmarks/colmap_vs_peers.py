@@ -120,6 +120,8 @@ def run_krarup(path: str, method: str, threads: int, settings: dict, repeat: int
         kept = np.array([key not in flagged for key in final["keys"]])
         out["rejected"] = int(gross.sum())
         out["cost_kept"] = float(result.cost_kept)
+        if hasattr(result, "rms_kept"):
+            out["rms_kept_px"] = float(result.rms_kept)
         out["check"]["cost_kept"] = 0.5 * float((final["norms"][kept] ** 2).sum())
         out["check"]["kept_rel_diff"] = (
             abs(out["check"]["cost_kept"] - out["cost_kept"]) / out["check"]["cost_kept"]
@@ -225,7 +227,11 @@ def run_model(path: str, config: str, threads: int, gauges: list[str], repeat: i
         print(row_text(name, r, base))
     for name, r in rows:
         if r.get("solver") == "krarup" and "check" in r:
-            print(f"- {name}: status {r['status']}, sigma0 {r['sigma0']:.4f}, check {r['check']}")
+            rms = f", RMS kept {r['rms_kept_px']:.4g} px" if "rms_kept_px" in r else ""
+            print(
+                f"- {name}: status {r['status']}, sigma0 {r['sigma0']:.4f}{rms}, "
+                f"check {r['check']}"
+            )
     ceres = [r for name, r in rows[1:n_ls] if "error" not in r]
     goals = {}
     if base and ceres:
