@@ -64,14 +64,46 @@ def synthetic(tmp_path, seed=0, noise=0.5, outliers=(), points=150):
     return path, obs
 
 
-def test_tiny_file_reads_and_is_reported_as_underdetermined():
-    project = krarup.read_project(DATA / "dubrovnik-3-7-pre.txt")
+def read_bal_text(path):
+    """Cameras, points and observations of a plain BAL file, parsed independently."""
+    tokens = path.read_text().split()
+    n_cams, n_pts, n_obs = map(int, tokens[:3])
+    rows = [tokens[3 + 4 * k : 7 + 4 * k] for k in range(n_obs)]
+    obs = [(int(c), int(p), np.array([x, y], float)) for c, p, x, y in rows]
+    values = np.array(tokens[3 + 4 * n_obs :], float)
+    return values[: 9 * n_cams].reshape(n_cams, 9), values[9 * n_cams :].reshape(n_pts, 3), obs
+
+
+@pytest.mark.parametrize(
+    "name, images, observations, redundancy",
+    # 2 x observations coordinates for 27 camera + 21 point unknowns less the 7 of the gauge
+    [("dubrovnik-3-7-pre.txt", 3, 19, -3), ("dubrovnik-3-7-18-pre.txt", 3, 18, -5)],
+)
+def test_tiny_files_are_reported_as_underdetermined_and_left_as_read(
+    name, images, observations, redundancy
+):
+    project = krarup.read_project(DATA / name)
     assert project.format == "bal"
-    assert project.counts["images"] == 3 and project.counts["image_observations"] == 19
-    result = krarup.adjust(project, method="least_squares")
-    # 38 coordinates for 27 camera + 21 point unknowns less the 7 of the gauge
-    assert result.status == "no_redundancy"
-    assert "-3" in result.message
+    assert project.counts["images"] == images
+    assert project.counts["image_observations"] == observations
+    cams, pts, obs = read_bal_text(DATA / name)
+    # The BAL camera on real data: the cost of the file as read, by the independent model.
+    expected = 0.5 * sum(((bal_project(cams[c], pts[j]) - xy) ** 2).sum() for c, j, xy in obs)
+    for method in ("least_squares", "danish"):
+        result = krarup.adjust(project, method=method)
+        assert result.status == "no_redundancy"
+        assert f"n - u = {redundancy} " in result.message
+        assert f"{2 * observations} observation components for 41 free unknowns" in result.message
+        # Refused before any step: no trace, the estimate untouched.
+        assert result.trace == []
+        assert result.cost == pytest.approx(expected, rel=1e-12)
+        assert np.array_equal(result.images["orientation"], cams)
+        assert np.array_equal(result.points["xyz"], pts)
+
+
+def test_tiny_file_with_a_point_seen_once_names_it():
+    with pytest.raises(krarup.GeometryError, match="point 0 is observed in one image only"):
+        krarup.adjust(DATA / "dubrovnik-1-1-pre.txt", method="least_squares")
 
 
 def test_least_squares_reaches_the_noise_level_and_exports(tmp_path):

@@ -875,6 +875,18 @@ pub fn run_schedule<M: Model>(
     runner.sigma_ref = runner.model.sigma_ref();
     runner.last_weights = runner.groups.iter().map(|g| g.ap).collect();
     runner.removed = vec![false; runner.groups.len()];
+    // Too few observations whatever the weights: say so before any step moves the estimate.
+    let components = runner.v.len() as i64;
+    if components - free as i64 <= 0 {
+        let outcome = Err(ModelFailure {
+            kind: Status::NoRedundancy,
+            message: format!(
+                "redundancy n - u = {} is not positive: {components} observation components for {free} free unknowns",
+                components - free as i64
+            ),
+        });
+        return finish(runner, outcome);
+    }
     let outcome = match opts.method {
         Method::LeastSquares => runner.least_squares(opts.ls_max_iterations, observer),
         Method::Danish | Method::DanishRedundancy => runner.danish(observer),
