@@ -101,9 +101,11 @@ def test_tiny_files_are_reported_as_underdetermined_and_left_as_read(
         assert np.array_equal(result.points["xyz"], pts)
 
 
-def test_tiny_file_with_a_point_seen_once_names_it():
-    with pytest.raises(krarup.GeometryError, match="point 0 is observed in one image only"):
-        krarup.adjust(DATA / "dubrovnik-1-1-pre.txt", method="least_squares")
+def test_tiny_file_with_a_point_seen_once_names_it_and_the_file():
+    path = DATA / "dubrovnik-1-1-pre.txt"
+    with pytest.raises(krarup.GeometryError) as e:
+        krarup.adjust(path, method="least_squares")
+    assert str(e.value) == f"{path}: point 0 is observed in one image only: nothing fixes its depth"
 
 
 def test_least_squares_reaches_the_noise_level_and_exports(tmp_path):

@@ -161,3 +161,12 @@ def test_simulate_then_adjust(tmp_path):
     table = rows(tmp_path / "out" / "gross_errors.csv")
     found = {(g["kind"], g["image"], g["point"]) for g in table}
     assert planted_many_rays(truth) <= found
+
+
+def test_degenerate_geometry_names_the_input(tmp_path):
+    tiny = Path(__file__).parent / "data" / "dubrovnik-1-1-pre.txt"
+    done = run("adjust", tiny, "--out", tmp_path / "out")
+    assert done.returncode == 2
+    assert f"krarup: error: {tiny}: point 0 is observed in one image only" in done.stderr
+    assert "Traceback" not in done.stderr
+    assert not (tmp_path / "out").exists()

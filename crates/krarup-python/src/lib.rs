@@ -585,10 +585,11 @@ fn adjust(
                     .map_err(Error::Block),
                 Input::Bal(b, _) => {
                     krarup_core::adjust_bal(b.clone(), &options, 1.0, &mut observer)
-                        .map_err(Error::Block)
+                        .map_err(|e| located(&b.path, Error::Block(e)))
                 }
                 Input::Colmap(m, _) => {
                     krarup_core::adjust_colmap(m.clone(), &options, 1.0, &mut observer)
+                        .map_err(|e| located(&m.folder, e))
                 }
             }
         })
@@ -691,4 +692,20 @@ fn approximation_dict<'py>(
         a.redundancy_overstatement_total,
     )?;
     Ok(d)
+}
+
+/// A BAL or COLMAP block that cannot be adjusted (a point seen once, a singular system) as
+/// the geometry error of its input, which then names the file or folder; options stay
+/// options errors.
+fn located(input: &std::path::Path, e: Error) -> Error {
+    match e {
+        Error::Block(krarup_core::BlockError::Options(m)) => {
+            Error::Block(krarup_core::BlockError::Options(m))
+        }
+        Error::Block(error) => Error::Geometry {
+            file: input.to_path_buf(),
+            error,
+        },
+        other => other,
+    }
 }
