@@ -694,7 +694,7 @@ fn approximation_dict<'py>(
     Ok(d)
 }
 
-/// A BAL or COLMAP block that cannot be adjusted (a point seen once, a singular system) as
+/// A BAL or COLMAP block that cannot be set up (a point seen once) as
 /// the geometry error of its input, which then names the file or folder; options stay
 /// options errors.
 fn located(input: &std::path::Path, e: Error) -> Error {
