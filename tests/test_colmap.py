@@ -517,3 +517,16 @@ def test_intrinsics_inexact_reweighting_steps_find_what_exact_steps_find(tmp_pat
         assert (a["camera"], a["parameter"]) == (b["camera"], b["parameter"])
         assert abs(a["value"] - b["value"]) < 0.01 * b["sd"], (a, b)
         assert a["sd"] == pytest.approx(b["sd"], rel=1e-3), (a, b)
+
+
+def test_a_point_seen_once_names_the_point_and_the_model(tmp_path):
+    m, _ = synthetic_model(seed=3)
+    first = m["points"][0]
+    first["track"] = first["track"][:1]
+    for im in m["images"][1:]:
+        xy, _ = im["points2d"][1]
+        im["points2d"][1] = (xy, None)
+    folder = write_text(tmp_path / "one_ray", m)
+    with pytest.raises(krarup.GeometryError) as e:
+        krarup.adjust(folder, method="least_squares")
+    assert str(e.value).startswith(f"{folder}: point {first['id']} is observed in one image only")
