@@ -699,13 +699,12 @@ fn approximation_dict<'py>(
 /// options errors.
 fn located(input: &std::path::Path, e: Error) -> Error {
     match e {
-        Error::Block(krarup_core::BlockError::Options(m)) => {
-            Error::Block(krarup_core::BlockError::Options(m))
+        Error::Block(error) if !matches!(error, krarup_core::BlockError::Options(_)) => {
+            Error::Geometry {
+                file: input.to_path_buf(),
+                error,
+            }
         }
-        Error::Block(error) => Error::Geometry {
-            file: input.to_path_buf(),
-            error,
-        },
         other => other,
     }
 }

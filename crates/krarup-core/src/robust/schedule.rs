@@ -876,13 +876,13 @@ pub fn run_schedule<M: Model>(
     runner.last_weights = runner.groups.iter().map(|g| g.ap).collect();
     runner.removed = vec![false; runner.groups.len()];
     // Too few observations whatever the weights: say so before any step moves the estimate.
-    let components = runner.v.len() as i64;
-    if components - free as i64 <= 0 {
+    let components = runner.v.len();
+    let redundancy = components as i64 - free as i64;
+    if redundancy <= 0 {
         let outcome = Err(ModelFailure {
             kind: Status::NoRedundancy,
             message: format!(
-                "redundancy n - u = {} is not positive: {components} observation components for {free} free unknowns",
-                components - free as i64
+                "redundancy n - u = {redundancy} is not positive: {components} observation components for {free} free unknowns"
             ),
         });
         return finish(runner, outcome);
