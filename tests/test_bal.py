@@ -151,6 +151,31 @@ def test_danish_method_flags_the_outliers(tmp_path):
     assert summary["image_rms_kept"] == pytest.approx(danish.rms_kept, rel=1e-12)
 
 
+def test_danish_schedule_starts_after_specs_three_least_squares_iterations(tmp_path):
+    """BAL keeps SPEC.md's ls_iterations = 3 for the Danish schedule (plain least squares runs
+    to convergence): the reweighting steps go on converging the estimate, so the same planted
+    errors are found as from a least-squares phase run to its end, and the kept observations
+    carry the noise alone."""
+    planted = [(5, 25.0), (40, -30.0), (333, 20.0), (700, 40.0)]
+    path, _ = synthetic(tmp_path, seed=2, outliers=planted)
+    project = krarup.read_project(path)
+    assert project.options["ls_iterations"] == 3
+    assert project.options["ls_max_iterations"] == 100
+    ls = krarup.adjust(project, method="least_squares")
+    assert ls.status == "converged" and len(ls.trace) > 3
+    short = krarup.adjust(project, method="danish")
+    full = krarup.adjust(project, method="danish", settings={"ls_iterations": 100})
+    phases = [t["phase"] for t in short.trace]
+    assert phases[:3] == ["least_squares"] * 3 and phases[3] == "drastic"
+    assert phases.count("least_squares") == 3
+    assert full.trace[len(ls.trace)]["phase"] == "drastic"  # least squares ran to its end
+    assert short.status == full.status == "converged"
+    assert np.array_equal(short.gross, full.gross)
+    assert {k for k, _ in planted} <= set(np.flatnonzero(short.gross))
+    assert short.sigma0 == pytest.approx(full.sigma0, rel=1e-3)
+    assert short.rms_kept == pytest.approx(0.5 * np.sqrt(2.0), rel=0.15)
+
+
 def test_inexact_reweighting_steps_find_what_exact_steps_find(tmp_path):
     """BAL input solves the steps of the reweighting phases inexactly (reweighting_tolerance
     0.1, docs/method.md); least squares is always exact. Factorising every step instead must

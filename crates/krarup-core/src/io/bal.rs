@@ -220,14 +220,16 @@ pub fn write_bal(path: &Path, problem: &BalProblem) -> Result<(), String> {
     .map(|_| ())
 }
 
-/// The options a BAL problem starts from: poor starting values need the least-squares phase run
-/// to convergence (up to 100 damped iterations) before any weight is reduced, and far points
-/// whose depth hardly matters keep moving after the cost has settled, so a step that lowers the
-/// cost by less than 1e-6 (relative) also counts as converged. The reweighting phases solve
-/// their steps inexactly (relative residual 0.1): their weights change with every step anyway.
+/// The options a BAL problem starts from. The Danish schedule keeps SPEC.md's 3 least-squares
+/// iterations: run to convergence from poor starting values, least squares fits the gross errors
+/// and its weights then flag more good observations (benchmarks/bal_planted.py), while the
+/// reweighting steps go on converging the estimate. Plain least squares gets up to 100 damped
+/// iterations, and far points whose depth hardly matters keep moving after the cost has
+/// settled, so a step that lowers the cost by less than 1e-6 (relative) also counts as
+/// converged. The reweighting phases solve their steps inexactly (relative residual 0.1): their
+/// weights change with every step anyway.
 pub fn bal_options() -> Options {
     Options {
-        ls_iterations: 100,
         ls_max_iterations: 100,
         function_tolerance: 1e-6,
         reweighting_tolerance: 0.1,
