@@ -102,6 +102,12 @@ pub trait Model {
     fn set_step_tolerance(&mut self, tolerance: f64) {
         let _ = tolerance;
     }
+    /// The most reweighting steps the schedule may still take, the next one included (0 in
+    /// least squares): what a model that reuses work from step to step can weigh its renewal
+    /// against. A model that reuses nothing ignores it.
+    fn set_remaining_steps(&mut self, steps: usize) {
+        let _ = steps;
+    }
     /// Redundancy numbers at the current estimate with the normal-equation weights `weights`
     /// (as `step` gets them): per group, the sum over its components of the diagonal of
     /// Q_vv P, so that they add up to n - u. `None`: this model cannot compute them.
@@ -560,6 +566,8 @@ impl<M: Model> Runner<'_, M> {
         } else {
             0.0
         });
+        self.model
+            .set_remaining_steps(remaining_steps(phase, iteration, &self.opts));
         let step = self.model.step(&weights, p, &mut self.v)?;
         self.last_weights = weights;
         let (sigma0, redundancy) = self.groups().sigma0(
@@ -836,6 +844,23 @@ impl<M: Model> Runner<'_, M> {
             }
         }
         Ok(false)
+    }
+}
+
+/// The most reweighting steps left in the schedule at iteration `iteration` of `phase`, that one
+/// included: the drastic phase's (with its possible extra one) and the soft phase's, or those
+/// of the single reweighting phase of the other methods.
+fn remaining_steps(phase: Phase, iteration: usize, opts: &Options) -> usize {
+    let soft = opts.soft_max_iterations;
+    match phase {
+        Phase::LeastSquares | Phase::Snooping => 0,
+        Phase::Drastic => {
+            (opts.drastic_iterations + 2)
+                .saturating_sub(iteration)
+                .max(1)
+                + soft
+        }
+        _ => (soft + 1).saturating_sub(iteration).max(1),
     }
 }
 

@@ -363,6 +363,8 @@ pub struct SchurModel<const B: usize, P: Projector<B>> {
     step_tolerance: f64,
     /// Conjugate-gradient iterations an inexact step may take.
     inexact_max_cg: usize,
+    /// When to renew the preconditioner of inexact steps (see [`inexact::Renewal`]).
+    renewal: inexact::Renewal,
     timings: Timings,
     wy_buffer: Vec<([[f64; B]; 3], [[f64; 3]; B])>,
     eval_buffer: Vec<Eval<B>>,
@@ -653,6 +655,13 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             }
             held_blocks.push((f, as_row, as_col));
         }
+        let renewal = inexact::Renewal::new(inexact::form_cost(
+            B,
+            slot_obs.len(),
+            pairs.len(),
+            n_free,
+            &kind,
+        ));
         let mut solver = ReducedSolver::new(pattern, kind)?;
         // Inexact reweighting steps are preconditioned by the last factorisation.
         solver.keep_factorisation(options.reweighting_tolerance > 0.0);
@@ -686,6 +695,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             lambda: 1e-4,
             step_tolerance: 0.0,
             inexact_max_cg: inexact::INEXACT_MAX_CG,
+            renewal,
             slot_free,
             slot_point,
             slot_observed,
@@ -1684,6 +1694,10 @@ impl<const B: usize, P: Projector<B>> Model for SchurModel<B, P> {
         outcome
     }
 
+    fn set_remaining_steps(&mut self, steps: usize) {
+        self.renewal.remaining = steps;
+    }
+
     fn set_step_tolerance(&mut self, tolerance: f64) {
         self.step_tolerance = tolerance;
     }
@@ -1744,15 +1758,19 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
         };
         let mut trial = vec![0.0; residuals.len()];
         for attempt in 0..=self.max_retries {
-            // The first try of a reweighting step may be inexact; a retry forms the system.
-            let inexact = if attempt == 0 && self.step_tolerance > 0.0 {
+            // The first try of a reweighting step may be inexact; a retry forms the system, and
+            // so does a step whose preconditioner has grown too stale to pay for itself.
+            let inexact = if attempt == 0 && self.step_tolerance > 0.0 && !self.renewal.due() {
                 self.inexact_corrections(evals, shared, weights, residuals, lambda)?
             } else {
                 None
             };
             let solved = match inexact {
                 Some(step) => Ok(step),
-                None => self.solve_corrections(evals, shared, weights, residuals, lambda),
+                None => {
+                    self.renewal.formed(self.step_tolerance > 0.0);
+                    self.solve_corrections(evals, shared, weights, residuals, lambda)
+                }
             };
             let step = match solved {
                 Ok(step) => step,

@@ -14,7 +14,7 @@
 use rayon::prelude::*;
 
 use super::super::small::times3;
-use super::{Eval, LinearStep, Projector, SchurModel, SharedRows};
+use super::{Eval, LinearStep, Projector, SchurModel, SharedRows, SolverKind};
 use crate::robust::ModelFailure;
 use std::time::Instant;
 
@@ -22,6 +22,91 @@ use std::time::Instant;
 /// system formed and factorised (which also renews the preconditioner). On the BAL problems
 /// one iteration costs a twentieth to a tenth of a formed system, and 2 to 7 are needed.
 pub const INEXACT_MAX_CG: usize = 8;
+
+/// The cost of forming, factorising and solving the reduced system beyond an inexact step's
+/// first pass, in conjugate-gradient iterations: the multiply-adds of the slots' W and Y
+/// (15 B each), of the blocks' Y W^T (3 B^2 per slot pair) and of a dense factorisation
+/// ((n B)^3 / 6; a sparse one's fill is not known here and is left out), against a product's
+/// 4 B + 12 per slot, which take [`PRODUCT_SLOWNESS`] times as long each.
+pub(super) fn form_cost(
+    b: usize,
+    slots: usize,
+    pairs: usize,
+    n_free: usize,
+    kind: &SolverKind,
+) -> f64 {
+    let factor = match kind {
+        SolverKind::Dense => ((n_free * b) as f64).powi(3) / 6.0,
+        _ => 0.0,
+    };
+    let form = (15 * b * slots + 3 * b * b * pairs) as f64 + factor;
+    form / (PRODUCT_SLOWNESS * ((4 * b + 12) * slots.max(1)) as f64)
+}
+
+/// A product's multiply-adds stream the Jacobians from memory, those of a formed system work on
+/// blocks in cache: timed on the three BAL problems (1 and 2 threads), a formed system beyond
+/// the first pass cost 10.8 to 25 products, 1.56 to 1.59 times fewer than the count of
+/// multiply-adds says.
+const PRODUCT_SLOWNESS: f64 = 1.5;
+
+/// When a reweighting step is formed instead of solved inexactly, which renews the
+/// preconditioner. A step's conjugate-gradient iterations beyond those of a fresh
+/// preconditioner are what the kept one's staleness costs; the next step is formed when that
+/// cost, were it paid by every step the schedule may still take, would reach the cost of
+/// forming. The least-squares factorisation carries the gross errors at full weight, so the
+/// iterations a fresh one needs are taken as one until a reweighting step has been formed and
+/// the step after it counted. Counted in iterations, not seconds, so that the path does not
+/// depend on the machine.
+#[derive(Debug, Clone)]
+pub(super) struct Renewal {
+    /// Forming, in conjugate-gradient iterations ([`form_cost`]).
+    form_cost: f64,
+    /// The most reweighting steps left, the next one included (set by the schedule).
+    pub remaining: usize,
+    /// Iterations of the last inexact step since the last formed one.
+    last: Option<usize>,
+    /// Iterations a fresh preconditioner needs.
+    fresh: usize,
+    /// Whether the next inexact step is the first after a formed reweighting step.
+    counting_fresh: bool,
+}
+
+impl Renewal {
+    pub fn new(form_cost: f64) -> Self {
+        Renewal {
+            form_cost,
+            remaining: 0,
+            last: None,
+            fresh: 1,
+            counting_fresh: false,
+        }
+    }
+
+    /// Whether the next step should be formed.
+    pub fn due(&self) -> bool {
+        self.last.is_some_and(|k| {
+            (k.saturating_sub(self.fresh) * self.remaining) as f64 >= self.form_cost
+        })
+    }
+
+    /// A step was formed; `reweighting`: in a reweighting phase (least squares: weights one).
+    pub fn formed(&mut self, reweighting: bool) {
+        self.last = None;
+        self.counting_fresh = reweighting;
+        if !reweighting {
+            self.fresh = 1;
+        }
+    }
+
+    /// An inexact step reached its tolerance in `iterations`.
+    pub fn solved(&mut self, iterations: usize) {
+        if self.counting_fresh {
+            self.fresh = iterations.max(1);
+            self.counting_fresh = false;
+        }
+        self.last = Some(iterations);
+    }
+}
 
 /// Points per chunk of the sums over points: fixed by the problem alone (at most 64 chunks),
 /// so that the sums, added in chunk order, do not depend on the threads.
@@ -413,6 +498,9 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             }
         }
         self.timings.cg_iterations += iterations;
+        if reached {
+            self.renewal.solved(iterations);
+        }
         if !reached {
             self.timings.schur += t0.elapsed().as_secs_f64();
             return Ok(None);
@@ -733,5 +821,48 @@ mod tests {
         m.step(&weights, &weights, &mut v).unwrap();
         assert_eq!((m.timings.solves, m.timings.inexact_steps), (3, 1));
         assert_eq!(m.timings.cg_iterations, before + 1);
+    }
+
+    #[test]
+    fn a_stale_preconditioner_is_renewed_when_the_remaining_steps_would_pay_for_it() {
+        let mut m = model(false);
+        let cost = m.renewal.form_cost;
+        assert!(cost > 1.0, "{cost}");
+        let n = m.groups().len();
+        let mut v = vec![0.0; 2 * n];
+        m.residuals(&mut v);
+        let ones = vec![1.0; n];
+        m.step(&ones, &ones, &mut v).unwrap();
+        let weights: Vec<f64> = (0..n)
+            .map(|k| if k % 5 == 0 { 0.01 } else { 1.0 })
+            .collect();
+        m.set_step_tolerance(0.1);
+        m.set_remaining_steps(1);
+        m.step(&weights, &weights, &mut v).unwrap();
+        let k = m.timings.cg_iterations;
+        assert_eq!(m.timings.inexact_steps, 1);
+        assert!(k > 1, "{k} iterations: nothing to save");
+        // One step left: k - 1 iterations saved do not pay for forming; the step is inexact.
+        assert!(((k - 1) as f64) < cost);
+        m.step(&weights, &weights, &mut v).unwrap();
+        assert_eq!((m.timings.solves, m.timings.inexact_steps), (3, 2));
+        // Enough steps left that the same saving on each pays for it: the next step is formed.
+        let k = m.timings.cg_iterations - k;
+        m.set_remaining_steps((cost / (k - 1) as f64).ceil() as usize);
+        let before = m.timings.cg_iterations;
+        m.step(&weights, &weights, &mut v).unwrap();
+        assert_eq!((m.timings.solves, m.timings.inexact_steps), (4, 2));
+        assert_eq!(m.timings.cg_iterations, before);
+        // The next step is inexact with the renewed preconditioner, its iterations those of a
+        // fresh one: the same saving no longer counts, and the step after it is inexact too.
+        m.step(&weights, &weights, &mut v).unwrap();
+        assert_eq!((m.timings.solves, m.timings.inexact_steps), (5, 3));
+        let fresh = m.timings.cg_iterations - before;
+        assert!(
+            fresh < k,
+            "a renewed preconditioner took {fresh} iterations, the stale one {k}"
+        );
+        m.step(&weights, &weights, &mut v).unwrap();
+        assert_eq!((m.timings.solves, m.timings.inexact_steps), (6, 4));
     }
 }
