@@ -26,8 +26,11 @@ pub const INEXACT_MAX_CG: usize = 8;
 /// The cost of forming, factorising and solving the reduced system beyond an inexact step's
 /// first pass, in conjugate-gradient iterations: the multiply-adds of the slots' W and Y
 /// (15 B each), of the blocks' Y W^T (3 B^2 per slot pair) and of a dense factorisation
-/// ((n B)^3 / 6; a sparse one's fill is not known here and is left out), against a product's
-/// 4 B + 12 per slot, which take [`PRODUCT_SLOWNESS`] times as long each.
+/// ((n B)^3 / 6), against a product's 4 B + 12 per slot, which take [`PRODUCT_SLOWNESS`] times
+/// as long each. A sparse factorisation's cost is not known before it is done (its fill), and
+/// on large blocks it is most of a formed step: infinite, so that the rule never renews it (on
+/// the simulated 1,000- and 5,000-image aerial blocks, counting it as nothing made the Danish
+/// schedule 12-18 % slower).
 pub(super) fn form_cost(
     b: usize,
     slots: usize,
@@ -37,7 +40,7 @@ pub(super) fn form_cost(
 ) -> f64 {
     let factor = match kind {
         SolverKind::Dense => ((n_free * b) as f64).powi(3) / 6.0,
-        _ => 0.0,
+        _ => return f64::INFINITY,
     };
     let form = (15 * b * slots + 3 * b * b * pairs) as f64 + factor;
     form / (PRODUCT_SLOWNESS * ((4 * b + 12) * slots.max(1)) as f64)
@@ -827,7 +830,7 @@ mod tests {
     fn a_stale_preconditioner_is_renewed_when_the_remaining_steps_would_pay_for_it() {
         let mut m = model(false);
         let cost = m.renewal.form_cost;
-        assert!(cost > 1.0, "{cost}");
+        assert!(cost > 1.0 && cost.is_finite(), "{cost}");
         let n = m.groups().len();
         let mut v = vec![0.0; 2 * n];
         m.residuals(&mut v);
