@@ -1028,6 +1028,18 @@ fn finish<M: Model>(runner: Runner<'_, M>, outcome: Result<bool, ModelFailure>) 
 mod tests {
     use super::*;
 
+    #[test]
+    fn remaining_steps_count_the_drastic_extra_step_and_the_soft_limit() {
+        let o = Options::default(); // 2 drastic (+1), 10 soft
+        assert_eq!(remaining_steps(Phase::LeastSquares, 3, &o), 0);
+        assert_eq!(remaining_steps(Phase::Drastic, 1, &o), 3 + 10);
+        assert_eq!(remaining_steps(Phase::Drastic, 3, &o), 1 + 10);
+        assert_eq!(remaining_steps(Phase::Soft, 1, &o), 10);
+        assert_eq!(remaining_steps(Phase::Soft, 10, &o), 1);
+        assert_eq!(remaining_steps(Phase::Huber, 4, &o), 7);
+        assert_eq!(remaining_steps(Phase::Snooping, 1, &o), 0);
+    }
+
     /// Repeated measurements of one unknown: the simplest model the schedule can drive.
     struct Mean {
         obs: Vec<f64>,
