@@ -229,8 +229,7 @@ def run_model(path: str, config: str, threads: int, gauges: list[str], repeat: i
         if r.get("solver") == "krarup" and "check" in r:
             rms = f", RMS kept {r['rms_kept_px']:.4g} px" if "rms_kept_px" in r else ""
             print(
-                f"- {name}: status {r['status']}, sigma0 {r['sigma0']:.4f}{rms}, "
-                f"check {r['check']}"
+                f"- {name}: status {r['status']}, sigma0 {r['sigma0']:.4f}{rms}, check {r['check']}"
             )
     ceres = [r for name, r in rows[1:n_ls] if "error" not in r]
     goals = {}

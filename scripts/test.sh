@@ -12,4 +12,5 @@ cargo fmt --all --check
 cargo clippy --workspace --all-targets -- -D warnings
 cargo test -p krarup-core
 ruff check python tests benchmarks
+ruff format --check python tests benchmarks
 python -m pytest -q tests

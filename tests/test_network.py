@@ -41,9 +41,7 @@ def levelling(noise=True, blunder=None, seed=4):
 
 def run(a, dh, names, x0, **kw):
     labels = [f"{f}-{t}" for f, t in LINES]
-    return krarup.adjust_network(
-        a, dh, SIGMA, fixed=["A"], names=names, x0=x0, labels=labels, **kw
-    )
+    return krarup.adjust_network(a, dh, SIGMA, fixed=["A"], names=names, x0=x0, labels=labels, **kw)
 
 
 def test_levelling_blunder_is_flagged_by_danish_only():

@@ -305,6 +305,9 @@ def main(argv: list[str] | None = None) -> int:
     except krarup.OutputError as e:
         print(f"krarup: error: {e}", file=sys.stderr)
         return EXIT_FAILED
+    except krarup.InternalError as e:
+        print(f"krarup: {e}", file=sys.stderr)
+        return EXIT_FAILED
     except BrokenPipeError:  # `krarup ... | head`: the reader left; the results are written
         sys.stderr.close()
         return EXIT_OK

@@ -3,6 +3,7 @@
 use pyo3::create_exception;
 use pyo3::exceptions::PyException;
 use pyo3::prelude::*;
+use std::panic::{catch_unwind, AssertUnwindSafe};
 
 create_exception!(
     krarup,
@@ -40,6 +41,28 @@ create_exception!(
     KrarupError,
     "The results could not be written."
 );
+create_exception!(
+    krarup,
+    InternalError,
+    KrarupError,
+    "A bug in krarup: the core stopped on a broken invariant. Please report it with the input."
+);
+
+/// Run core work with the interpreter released, turning a panic into an `InternalError` so
+/// that nothing unwinds across the Python boundary.
+pub fn detached<T: Send>(py: Python<'_>, work: impl FnOnce() -> T + Send) -> PyResult<T> {
+    py.detach(|| catch_unwind(AssertUnwindSafe(work)))
+        .map_err(|payload| {
+            let what = payload
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| payload.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "no message".to_string());
+            InternalError::new_err(format!(
+                "internal error in krarup's core ({what}); this is a bug, please report it with the input"
+            ))
+        })
+}
 
 /// Convert a core error into the matching Python exception.
 pub fn to_py(err: krarup_core::Error) -> PyErr {
@@ -73,5 +96,6 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("OptionsError", py.get_type::<OptionsError>())?;
     m.add("OutputError", py.get_type::<OutputError>())?;
     m.add("NetworkError", py.get_type::<NetworkError>())?;
+    m.add("InternalError", py.get_type::<InternalError>())?;
     Ok(())
 }

@@ -434,11 +434,9 @@ impl PyResult_ {
     /// files of the model, text or binary as read, into the folder `path`).
     fn export(&self, py: Python<'_>, path: PathBuf) -> PyResult<()> {
         match &self.outcome.scene {
-            krarup_core::Scene::Bal(b) => py
-                .detach(|| krarup_core::io::write_bal(&path, b))
+            krarup_core::Scene::Bal(b) => errors::detached(py, || krarup_core::io::write_bal(&path, b))?
                 .map_err(|m| errors::to_py(Error::Output(m))),
-            krarup_core::Scene::Colmap(m) => py
-                .detach(|| krarup_core::io::write_colmap(&path, m, m.format))
+            krarup_core::Scene::Colmap(m) => errors::detached(py, || krarup_core::io::write_colmap(&path, m, m.format))?
                 .map(|_| ())
                 .map_err(|m| errors::to_py(Error::Output(m))),
             krarup_core::Scene::Block(_) => Err(errors::OutputError::new_err(
@@ -478,9 +476,9 @@ impl PyResult_ {
             inputs: &self.inputs,
             extra: self.extra.clone(),
         };
-        let written = py
-            .detach(|| krarup_core::write_results(&out, &self.outcome, &ctx))
-            .map_err(|m| errors::to_py(Error::Output(m)))?;
+        let written =
+            errors::detached(py, || krarup_core::write_results(&out, &self.outcome, &ctx))?
+                .map_err(|m| errors::to_py(Error::Output(m)))?;
         Ok(written.iter().map(|p| p.display().to_string()).collect())
     }
     fn __repr__(&self) -> String {
@@ -510,9 +508,8 @@ fn trace_dict<'py>(py: Python<'py>, t: &krarup_core::TraceEntry) -> PyResult<Bou
 /// Read a project (a folder holding project.toml, or the file itself).
 #[pyfunction]
 fn read_project(py: Python<'_>, path: PathBuf) -> PyResult<PyProject> {
-    let inner = py
-        .detach(|| krarup_core::read_project(&path))
-        .map_err(errors::to_py)?;
+    let inner =
+        errors::detached(py, || krarup_core::read_project(&path))?.map_err(errors::to_py)?;
     Ok(PyProject {
         inner: Input::Project(inner),
     })
@@ -521,8 +518,7 @@ fn read_project(py: Python<'_>, path: PathBuf) -> PyResult<PyProject> {
 /// Read a BAL problem (`.txt` or `.bz2`).
 #[pyfunction]
 fn read_bal(py: Python<'_>, path: PathBuf) -> PyResult<PyProject> {
-    let bal = py
-        .detach(|| krarup_core::read_bal(&path))
+    let bal = errors::detached(py, || krarup_core::read_bal(&path))?
         .map_err(|e| errors::to_py(Error::Input(e)))?;
     Ok(PyProject {
         inner: Input::Bal(bal, krarup_core::io::bal_options()),
@@ -533,8 +529,7 @@ fn read_bal(py: Python<'_>, path: PathBuf) -> PyResult<PyProject> {
 /// `.txt`).
 #[pyfunction]
 fn read_colmap(py: Python<'_>, path: PathBuf) -> PyResult<PyProject> {
-    let model = py
-        .detach(|| krarup_core::read_colmap(&path))
+    let model = errors::detached(py, || krarup_core::read_colmap(&path))?
         .map_err(|e| errors::to_py(Error::Input(e)))?;
     Ok(PyProject {
         inner: Input::Colmap(model, krarup_core::io::colmap_options()),
@@ -567,7 +562,7 @@ fn adjust(
     options.validate().map_err(errors::OptionsError::new_err)?;
     let pool = rayon_pool(threads.unwrap_or(0))?;
     let mut callback_error: Option<PyErr> = None;
-    let outcome = py.detach(|| {
+    let outcome = errors::detached(py, || {
         pool.install(|| {
             let mut observer = |t: &krarup_core::TraceEntry| {
                 if let Some(cb) = &progress {
@@ -593,7 +588,7 @@ fn adjust(
                 }
             }
         })
-    });
+    })?;
     if let Some(e) = callback_error {
         return Err(e);
     }
@@ -627,6 +622,13 @@ fn rayon_pool(threads: usize) -> PyResult<rayon::ThreadPool> {
 }
 
 /// The compiled core of krarup.
+/// For the tests of the boundary only: panic inside detached core work, as a broken invariant
+/// would, so that the conversion to `InternalError` can be checked from Python.
+#[pyfunction]
+fn _panic_in_core(py: Python<'_>, message: String) -> PyResult<()> {
+    errors::detached(py, || -> () { panic!("{message}") })
+}
+
 #[pymodule]
 fn _krarup(m: &Bound<'_, PyModule>) -> PyResult<()> {
     errors::register(m)?;
@@ -637,6 +639,7 @@ fn _krarup(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(read_colmap, m)?)?;
     m.add_function(wrap_pyfunction!(adjust, m)?)?;
     m.add_function(wrap_pyfunction!(default_options, m)?)?;
+    m.add_function(wrap_pyfunction!(_panic_in_core, m)?)?;
     m.add_class::<network::PyNetworkResult>()?;
     m.add_function(wrap_pyfunction!(network::adjust_linear, m)?)?;
     m.add_function(wrap_pyfunction!(network::adjust_nonlinear, m)?)?;

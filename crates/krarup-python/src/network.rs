@@ -180,8 +180,7 @@ impl PyNetworkResult {
     }
     /// Write the results folder (whole or not at all); returns the paths written.
     fn write(&self, py: Python<'_>, out: PathBuf) -> PyResult<Vec<String>> {
-        let written = py
-            .detach(|| write_orientation(&out, &self.inner))
+        let written = errors::detached(py, || write_orientation(&out, &self.inner))?
             .map_err(|m| errors::to_py(Error::Output(m)))?;
         Ok(written.iter().map(|p| p.display().to_string()).collect())
     }
@@ -351,21 +350,20 @@ pub fn adjust_linear(
             .collect(),
         observed,
     };
-    let out = py
-        .detach(|| {
-            adjust_network(
-                residuals,
-                x0,
-                &fixed,
-                names,
-                &groups,
-                sigma_ref,
-                length_scale,
-                &options,
-                &mut |_| {},
-            )
-        })
-        .map_err(|e| errors::to_py(Error::Network(e)))?;
+    let out = errors::detached(py, || {
+        adjust_network(
+            residuals,
+            x0,
+            &fixed,
+            names,
+            &groups,
+            sigma_ref,
+            length_scale,
+            &options,
+            &mut |_| {},
+        )
+    })?
+    .map_err(|e| errors::to_py(Error::Network(e)))?;
     Ok(PyNetworkResult {
         inner: Orientation::from_network(out),
     })

@@ -36,19 +36,18 @@ pub fn orient_absolute(
 ) -> PyResult<PyNetworkResult> {
     let unit = self::angle_unit(angle_unit)?;
     let options = options_from(&Options::default(), settings)?;
-    let o = py
-        .detach(|| {
-            krarup_core::orient::orient_absolute_files(
-                &model,
-                &control,
-                sigma_xy,
-                sigma_z,
-                unit,
-                &options,
-                &mut |_| {},
-            )
-        })
-        .map_err(errors::to_py)?;
+    let o = errors::detached(py, || {
+        krarup_core::orient::orient_absolute_files(
+            &model,
+            &control,
+            sigma_xy,
+            sigma_z,
+            unit,
+            &options,
+            &mut |_| {},
+        )
+    })?
+    .map_err(errors::to_py)?;
     Ok(PyNetworkResult { inner: o })
 }
 
@@ -73,9 +72,10 @@ pub fn orient_relative(
     settings: Option<Vec<(String, String)>>,
 ) -> PyResult<PyNetworkResult> {
     let (p, options) = project_and_options(&project, settings)?;
-    let o = py
-        .detach(|| krarup_core::orient::orient_relative(&p, &first, &second, &options, &mut |_| {}))
-        .map_err(errors::to_py)?;
+    let o = errors::detached(py, || {
+        krarup_core::orient::orient_relative(&p, &first, &second, &options, &mut |_| {})
+    })?
+    .map_err(errors::to_py)?;
     Ok(PyNetworkResult { inner: o })
 }
 
@@ -89,8 +89,9 @@ pub fn orient_resection(
     settings: Option<Vec<(String, String)>>,
 ) -> PyResult<PyNetworkResult> {
     let (p, options) = project_and_options(&project, settings)?;
-    let o = py
-        .detach(|| krarup_core::orient::orient_resection(&p, &image, &options, &mut |_| {}))
-        .map_err(errors::to_py)?;
+    let o = errors::detached(py, || {
+        krarup_core::orient::orient_resection(&p, &image, &options, &mut |_| {})
+    })?
+    .map_err(errors::to_py)?;
     Ok(PyNetworkResult { inner: o })
 }
