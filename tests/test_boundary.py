@@ -6,9 +6,10 @@ import krarup
 import krarup._krarup as core
 
 
-def test_a_panic_in_the_core_becomes_an_internal_error_naming_the_cause():
+@pytest.mark.parametrize("release", [True, False], ids=["gil_released", "gil_held"])
+def test_a_panic_in_the_core_becomes_an_internal_error_naming_the_cause(release):
     with pytest.raises(krarup.InternalError) as info:
-        core._panic_in_core("block 7 missing from the pattern")
+        core._panic_in_core("block 7 missing from the pattern", release=release)
     message = str(info.value)
     assert "block 7 missing from the pattern" in message
     assert "bug" in message

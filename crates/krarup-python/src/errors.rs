@@ -51,17 +51,22 @@ create_exception!(
 /// Run core work with the interpreter released, turning a panic into an `InternalError` so
 /// that nothing unwinds across the Python boundary.
 pub fn detached<T: Send>(py: Python<'_>, work: impl FnOnce() -> T + Send) -> PyResult<T> {
-    py.detach(|| catch_unwind(AssertUnwindSafe(work)))
-        .map_err(|payload| {
-            let what = payload
-                .downcast_ref::<&str>()
-                .map(|s| s.to_string())
-                .or_else(|| payload.downcast_ref::<String>().cloned())
-                .unwrap_or_else(|| "no message".to_string());
-            InternalError::new_err(format!(
-                "internal error in krarup's core ({what}); this is a bug, please report it with the input"
-            ))
-        })
+    py.detach(|| guarded(work))
+}
+
+/// Run core work that calls back into Python (so keeps the interpreter), turning a panic
+/// into an `InternalError`.
+pub fn guarded<T>(work: impl FnOnce() -> T) -> PyResult<T> {
+    catch_unwind(AssertUnwindSafe(work)).map_err(|payload| {
+        let what = payload
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| payload.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "no message".to_string());
+        InternalError::new_err(format!(
+            "internal error in krarup's core ({what}); this is a bug, please report it with the input"
+        ))
+    })
 }
 
 /// Convert a core error into the matching Python exception.

@@ -622,11 +622,18 @@ fn rayon_pool(threads: usize) -> PyResult<rayon::ThreadPool> {
 }
 
 /// The compiled core of krarup.
-/// For the tests of the boundary only: panic inside detached core work, as a broken invariant
-/// would, so that the conversion to `InternalError` can be checked from Python.
+/// For the tests of the boundary only: panic inside core work, as a broken invariant would,
+/// with the interpreter released (`detached`) or kept (`guarded`), so that the conversion to
+/// `InternalError` can be checked from Python.
 #[pyfunction]
-fn _panic_in_core(py: Python<'_>, message: String) -> PyResult<()> {
-    errors::detached(py, || -> () { panic!("{message}") })
+#[pyo3(signature = (message, release=true))]
+fn _panic_in_core(py: Python<'_>, message: String, release: bool) -> PyResult<()> {
+    let work = || -> () { panic!("{message}") };
+    if release {
+        errors::detached(py, work)
+    } else {
+        errors::guarded(work)
+    }
 }
 
 #[pymodule]

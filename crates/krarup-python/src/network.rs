@@ -396,21 +396,25 @@ pub fn adjust_nonlinear(
         components: components_total,
         error: Rc::clone(&error),
     };
-    let model = krarup_core::network::NetworkModel::new(
-        residuals,
-        x0,
-        &fixed,
-        names,
-        &groups,
-        sigma_ref,
-        length_scale,
-        &options,
-    );
+    let model = errors::guarded(|| {
+        krarup_core::network::NetworkModel::new(
+            residuals,
+            x0,
+            &fixed,
+            names,
+            &groups,
+            sigma_ref,
+            length_scale,
+            &options,
+        )
+    })?;
     if let Some(e) = error.borrow_mut().take() {
         return Err(e);
     }
     let model = model.map_err(|e| errors::to_py(Error::Network(e)))?;
-    let out = krarup_core::network::adjust_model(model, &groups, &fixed, &options, &mut |_| {});
+    let out = errors::guarded(|| {
+        krarup_core::network::adjust_model(model, &groups, &fixed, &options, &mut |_| {})
+    })?;
     if let Some(e) = error.borrow_mut().take() {
         return Err(e);
     }
