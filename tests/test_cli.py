@@ -53,6 +53,7 @@ def test_adjust(standard_block, tmp_path):
         (t["phase"], t["iteration"], t["reduced"], t["rejected"]) for t in summary["iterations"]
     ]
     assert re.search(r"^status: converged\s+method: danish\s+sigma0: ", done.stdout, re.M)
+    assert "not converged" not in done.stdout
     m = re.search(r"^gross errors: (\d+)\s+unresolved points: (\d+)", done.stdout, re.M)
     assert m and int(m[1]) == summary["gross_errors"] and int(m[2]) == summary["unresolved"]
     for g in rows(out / "gross_errors.csv"):
@@ -96,6 +97,30 @@ def test_adjust_method_and_set(standard_block, tmp_path):
     assert [m[1] for m in lines] == ["least_squares", "least_squares"]
     assert "status: not_converged" in done.stdout and "method: least_squares" in done.stdout
     assert "gross errors: 0" in done.stdout
+    assert "not converged after least_squares iteration 2" in done.stdout
+    assert "--set ls_max_iterations=N lets it go on" in done.stdout
+
+
+def test_not_converged_says_where_it_stopped_and_which_option_goes_on(tmp_path):
+    out = tmp_path / "out"
+    done = run("adjust", DEMO, "--out", out, "--quiet", "--set", "soft_max_iterations=1")
+    assert done.returncode == 0, done.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "not_converged"
+    last = summary["iterations"][-1]
+    assert (last["phase"], last["iteration"]) == ("soft", 1)
+    bound = summary["options"]["convergence_ratio"] * summary["length_scale"]
+    assert last["max_correction"] > bound
+    m = re.search(
+        r"^not converged after soft iteration 1: the largest point correction (\S+) is above "
+        r"(\S+) \(convergence_ratio 1e-05 x length 1500\); every result is written; "
+        r"--set soft_max_iterations=N lets it go on$",
+        done.stdout,
+        re.M,
+    )
+    assert m, done.stdout
+    assert float(m[1]) == pytest.approx(last["max_correction"], rel=1e-2)
+    assert float(m[2]) == pytest.approx(bound, rel=1e-2)
 
 
 def test_adjust_into_the_project_folder_is_refused(standard_block, tmp_path):

@@ -57,6 +57,8 @@ def _summary(result: krarup.Result, out: Path | None, limit: int = 20) -> None:
     )
     if result.message:
         print(f"message: {result.message}")
+    if result.status == "not_converged" and result.trace:
+        print(_not_converged_note(result))
     print(f"gross errors: {len(gross)}   unresolved points: {len(result.unresolved)}")
     for g in gross[:limit]:
         if g["kind"] == "camera":
@@ -73,6 +75,24 @@ def _summary(result: krarup.Result, out: Path | None, limit: int = 20) -> None:
         print(f"unresolved: {names}{' ...' if len(result.unresolved) > limit else ''}")
     if out is not None:
         print(f"results: {out}")
+
+
+def _not_converged_note(result: krarup.Result) -> str:
+    """Where the iterations stopped, and the option that lets them go on."""
+    last = result.trace[-1]
+    limit_option = {
+        "least_squares": "ls_max_iterations=N",
+        "snooping": "ls_max_iterations=N or snooping_max_rounds=N",
+    }.get(last["phase"], "soft_max_iterations=N")
+    ratio = result.options["convergence_ratio"]
+    bound = ratio * result.length_scale
+    note = f"not converged after {last['phase']} iteration {last['iteration']}"
+    if last["max_correction"] > bound:
+        note += (
+            f": the largest point correction {last['max_correction']:.3g} is above "
+            f"{bound:.3g} (convergence_ratio {ratio:g} x length {result.length_scale:.6g})"
+        )
+    return f"{note}; every result is written; --set {limit_option} lets it go on"
 
 
 def _run_adjust(project_path, out, method, settings, threads, quiet, export=None):
