@@ -119,7 +119,9 @@ def adjust(
 
     `method` and `settings` (option name to value, as `--set` takes them) apply over the
     options of project.toml; `threads` defaults to all cores; `progress` is called with a
-    dict (phase, iteration, sigma0, reduced, rejected, max_correction) after each iteration.
+    dict (phase, iteration, sigma0, reduced, rejected, max_correction) after each iteration;
+    if it raises, or on Ctrl-C, the adjustment stops after that iteration and the exception is
+    raised.
     Not converging is a status of the result, not an exception; bad input raises InputError,
     a block without datum or with undetermined points GeometryError.
     """

@@ -13,6 +13,7 @@ import krarup
 from krarup import evaluate, simulate
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, as shells report it
 METHOD_HELP = (
     "danish (default) | danish_redundancy | snooping | huber | tukey | cauchy | igg3 | l1 | "
     "lp | least_squares (docs/method.md)"
@@ -328,6 +329,9 @@ def main(argv: list[str] | None = None) -> int:
     except krarup.InternalError as e:
         print(f"krarup: {e}", file=sys.stderr)
         return EXIT_FAILED
+    except KeyboardInterrupt:  # the core stops after the iteration it is in
+        print("krarup: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
     except BrokenPipeError:  # `krarup ... | head`: the reader left; the results are written
         sys.stderr.close()
         return EXIT_OK

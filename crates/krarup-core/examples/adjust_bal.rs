@@ -1,6 +1,7 @@
 //! Adjust a BAL file from the command line, for profiling the core without Python:
 //! `cargo run --release --example adjust_bal -- FILE [method] [threads] [name=value ...]`.
 
+use std::ops::ControlFlow;
 use std::path::PathBuf;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -23,7 +24,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .num_threads(threads)
         .build()?;
     let start = std::time::Instant::now();
-    let outcome = pool.install(|| krarup_core::adjust_bal(bal, &options, 1.0, &mut |_| {}))?;
+    let outcome = pool.install(|| {
+        krarup_core::adjust_bal(bal, &options, 1.0, &mut |_| ControlFlow::Continue(()))
+    })?;
     let a = &outcome.adjustment;
     println!(
         "{}: {} iterations, cost {:.6}, {:.3} s, {:?}",

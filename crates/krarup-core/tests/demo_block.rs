@@ -1,6 +1,7 @@
 //! End-to-end in Rust: the bundled example block, least squares against the Danish method.
 
 use std::collections::HashSet;
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 
 use krarup_core::{adjust, read_project, Method, Outcome, Status};
@@ -15,7 +16,8 @@ fn run(method: Method) -> Outcome {
         method,
         ..project.options.clone()
     };
-    adjust(project.block, &options, &mut |_| {}).expect("the demo block adjusts")
+    adjust(project.block, &options, &mut |_| ControlFlow::Continue(()))
+        .expect("the demo block adjusts")
 }
 
 /// (kind, image, point) of every flagged group.
@@ -104,7 +106,10 @@ fn every_linear_solver_gives_the_same_adjustment() {
         options.set("cg_tolerance", "1e-12").unwrap();
         // Every step solved exactly, so that only the linear solver differs.
         options.set("reweighting_tolerance", "0").unwrap();
-        adjust(project.block.clone(), &options, &mut |_| {}).unwrap()
+        adjust(project.block.clone(), &options, &mut |_| {
+            ControlFlow::Continue(())
+        })
+        .unwrap()
     };
     let dense = run_with("dense");
     for solver in ["sparse", "iterative"] {

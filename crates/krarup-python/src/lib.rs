@@ -4,7 +4,11 @@ mod errors;
 mod network;
 mod orient;
 
+use std::ops::ControlFlow;
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc;
+use std::time::Duration;
 
 use numpy::{PyArray1, PyArrayMethods};
 use pyo3::prelude::*;
@@ -542,6 +546,23 @@ fn default_options(py: Python<'_>) -> PyResult<Bound<'_, PyAny>> {
     options_dict(py, &Options::default())
 }
 
+/// The adjustment of one input, with its errors located in its file or folder.
+fn run_adjustment(
+    input: &Input,
+    options: &Options,
+    observer: &mut dyn FnMut(&krarup_core::TraceEntry) -> ControlFlow<()>,
+) -> Result<krarup_core::Outcome, Error> {
+    match input {
+        Input::Project(p) => {
+            krarup_core::adjust(p.block.clone(), options, observer).map_err(Error::Block)
+        }
+        Input::Bal(b, _) => krarup_core::adjust_bal(b.clone(), options, 1.0, observer)
+            .map_err(|e| located(&b.path, Error::Block(e))),
+        Input::Colmap(m, _) => krarup_core::adjust_colmap(m.clone(), options, 1.0, observer)
+            .map_err(|e| located(&m.folder, e)),
+    }
+}
+
 /// Adjust a project. `settings` maps option names to values (strings or numbers) applied over
 /// the project's options; `progress` is called with a dict after every iteration.
 #[pyfunction]
@@ -561,35 +582,53 @@ fn adjust(
     }
     options.validate().map_err(errors::OptionsError::new_err)?;
     let pool = rayon_pool(threads.unwrap_or(0))?;
+    // The schedule runs on a worker thread while this one, Python's thread, waits and looks
+    // for signals: Python runs its handlers (KeyboardInterrupt) only on the main thread.
+    let stop = AtomicBool::new(false);
     let mut callback_error: Option<PyErr> = None;
+    let mut signal_error: Option<PyErr> = None;
     let outcome = errors::detached(py, || {
-        pool.install(|| {
-            let mut observer = |t: &krarup_core::TraceEntry| {
-                if let Some(cb) = &progress {
-                    Python::attach(|py| {
-                        if callback_error.is_none() {
-                            if let Err(e) = trace_dict(py, t).and_then(|d| cb.call1(py, (d,))) {
-                                callback_error = Some(e);
-                            }
+        std::thread::scope(|scope| {
+            let (done, finished) = mpsc::channel::<()>();
+            let worker = scope.spawn(|| {
+                let _done = done; // dropped when the work ends, however it ends
+                pool.install(|| {
+                    let mut observer = |t: &krarup_core::TraceEntry| {
+                        if let Some(cb) = &progress {
+                            Python::attach(|py| {
+                                if callback_error.is_none() {
+                                    if let Err(e) =
+                                        trace_dict(py, t).and_then(|d| cb.call1(py, (d,)))
+                                    {
+                                        callback_error = Some(e);
+                                    }
+                                }
+                            });
                         }
-                    });
-                }
-            };
-            match &project.inner {
-                Input::Project(p) => krarup_core::adjust(p.block.clone(), &options, &mut observer)
-                    .map_err(Error::Block),
-                Input::Bal(b, _) => {
-                    krarup_core::adjust_bal(b.clone(), &options, 1.0, &mut observer)
-                        .map_err(|e| located(&b.path, Error::Block(e)))
-                }
-                Input::Colmap(m, _) => {
-                    krarup_core::adjust_colmap(m.clone(), &options, 1.0, &mut observer)
-                        .map_err(|e| located(&m.folder, e))
+                        if callback_error.is_some() || stop.load(Ordering::Relaxed) {
+                            ControlFlow::Break(())
+                        } else {
+                            ControlFlow::Continue(())
+                        }
+                    };
+                    run_adjustment(&project.inner, &options, &mut observer)
+                })
+            });
+            while let Err(mpsc::RecvTimeoutError::Timeout) =
+                finished.recv_timeout(Duration::from_millis(20))
+            {
+                if let Err(e) = Python::attach(|py| py.check_signals()) {
+                    signal_error = Some(e);
+                    stop.store(true, Ordering::Relaxed);
+                    break;
                 }
             }
+            worker
+                .join()
+                .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
         })
     })?;
-    if let Some(e) = callback_error {
+    if let Some(e) = signal_error.or(callback_error) {
         return Err(e);
     }
     let outcome = outcome.map_err(errors::to_py)?;

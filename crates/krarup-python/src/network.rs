@@ -1,6 +1,7 @@
 //! Bindings of the generic Gauss-Markov model and the result of networks and orientations.
 
 use std::cell::RefCell;
+use std::ops::ControlFlow;
 use std::path::PathBuf;
 use std::rc::Rc;
 
@@ -360,7 +361,7 @@ pub fn adjust_linear(
             sigma_ref,
             length_scale,
             &options,
-            &mut |_| {},
+            &mut |_| ControlFlow::Continue(()),
         )
     })?
     .map_err(|e| errors::to_py(Error::Network(e)))?;
@@ -413,7 +414,9 @@ pub fn adjust_nonlinear(
     }
     let model = model.map_err(|e| errors::to_py(Error::Network(e)))?;
     let out = errors::guarded(|| {
-        krarup_core::network::adjust_model(model, &groups, &fixed, &options, &mut |_| {})
+        krarup_core::network::adjust_model(model, &groups, &fixed, &options, &mut |_| {
+            ControlFlow::Continue(())
+        })
     })?;
     if let Some(e) = error.borrow_mut().take() {
         return Err(e);

@@ -1,5 +1,6 @@
 //! Bindings of the orientations: absolute, relative, resection.
 
+use std::ops::ControlFlow;
 use std::path::PathBuf;
 
 use pyo3::prelude::*;
@@ -44,7 +45,7 @@ pub fn orient_absolute(
             sigma_z,
             unit,
             &options,
-            &mut |_| {},
+            &mut |_| ControlFlow::Continue(()),
         )
     })?
     .map_err(errors::to_py)?;
@@ -73,7 +74,9 @@ pub fn orient_relative(
 ) -> PyResult<PyNetworkResult> {
     let (p, options) = project_and_options(&project, settings)?;
     let o = errors::detached(py, || {
-        krarup_core::orient::orient_relative(&p, &first, &second, &options, &mut |_| {})
+        krarup_core::orient::orient_relative(&p, &first, &second, &options, &mut |_| {
+            ControlFlow::Continue(())
+        })
     })?
     .map_err(errors::to_py)?;
     Ok(PyNetworkResult { inner: o })
@@ -90,7 +93,9 @@ pub fn orient_resection(
 ) -> PyResult<PyNetworkResult> {
     let (p, options) = project_and_options(&project, settings)?;
     let o = errors::detached(py, || {
-        krarup_core::orient::orient_resection(&p, &image, &options, &mut |_| {})
+        krarup_core::orient::orient_resection(&p, &image, &options, &mut |_| {
+            ControlFlow::Continue(())
+        })
     })?
     .map_err(errors::to_py)?;
     Ok(PyNetworkResult { inner: o })

@@ -7,6 +7,7 @@ mod solver;
 use faer::Mat;
 use rayon::prelude::*;
 use solver::{Normal, Rows};
+use std::ops::ControlFlow;
 
 use crate::robust::{
     run_schedule, Adjustment, GroupInfo, GroupKind, LinearSolver, Model, ModelFailure, Options,
@@ -612,7 +613,7 @@ pub fn adjust_model<R: Residuals>(
     groups: &[NetworkGroup],
     fixed: &[bool],
     options: &Options,
-    observer: &mut dyn FnMut(&TraceEntry),
+    observer: &mut dyn FnMut(&TraceEntry) -> ControlFlow<()>,
 ) -> NetworkOutcome {
     let adjustment = run_schedule(&mut model, options, observer);
     let n = adjustment.p.len();
@@ -658,7 +659,7 @@ pub fn adjust_network<R: Residuals>(
     sigma_ref: Option<f64>,
     length_scale: f64,
     options: &Options,
-    observer: &mut dyn FnMut(&TraceEntry),
+    observer: &mut dyn FnMut(&TraceEntry) -> ControlFlow<()>,
 ) -> Result<NetworkOutcome, NetworkError> {
     options.validate().map_err(NetworkError::Invalid)?;
     let model = NetworkModel::new(

@@ -1,4 +1,5 @@
 use super::*;
+use std::ops::ControlFlow;
 
 /// A levelling network: benchmarks A..F, height differences between pairs, A fixed.
 fn levelling(
@@ -66,7 +67,7 @@ fn run(blunder: f64, options: &Options) -> NetworkOutcome {
         None,
         1.0,
         options,
-        &mut |_| {},
+        &mut |_| ControlFlow::Continue(()),
     )
     .unwrap()
 }
@@ -138,7 +139,7 @@ fn noise_free_linear_network_is_exact() {
         None,
         1.0,
         &Options::default(),
-        &mut |_| {},
+        &mut |_| ControlFlow::Continue(()),
     )
     .unwrap();
     for i in 0..6 {
@@ -159,7 +160,7 @@ fn datum_defect_is_singular_and_named() {
         None,
         1.0,
         &Options::default(),
-        &mut |_| {},
+        &mut |_| ControlFlow::Continue(()),
     )
     .unwrap();
     assert_eq!(out.adjustment.status, Status::Singular);
@@ -196,7 +197,7 @@ fn unobserved_unknown_is_named() {
         None,
         1.0,
         &Options::default(),
-        &mut |_| {},
+        &mut |_| ControlFlow::Continue(()),
     )
     .unwrap();
     assert_eq!(out.adjustment.status, Status::Singular);
@@ -231,7 +232,7 @@ fn sparse_and_dense_agree() {
             linear_solver: LinearSolver::Sparse,
             ..Options::default()
         },
-        &mut |_| {},
+        &mut |_| ControlFlow::Continue(()),
     )
     .unwrap();
     assert_eq!(s.adjustment.status, Status::Singular);
@@ -303,7 +304,10 @@ fn large_networks_use_the_sparse_cholesky() {
         method: crate::robust::Method::LeastSquares,
         ..Options::default()
     };
-    let out = adjust_network(r, x0, &fixed, names, &groups, None, 1.0, &ls, &mut |_| {}).unwrap();
+    let out = adjust_network(r, x0, &fixed, names, &groups, None, 1.0, &ls, &mut |_| {
+        ControlFlow::Continue(())
+    })
+    .unwrap();
     assert!(out.sparse);
     assert_eq!(out.adjustment.status, Status::Converged);
     for i in 0..n {

@@ -2,6 +2,7 @@
 //! to ground, with the control points' XY and Z groups as observations.
 
 use std::collections::HashMap;
+use std::ops::ControlFlow;
 use std::path::Path;
 
 use super::{orientation_error, symmetric_eigen, ControlRow, Orientation};
@@ -212,7 +213,7 @@ pub fn orient_absolute(
     control: &[ControlRow],
     angle_unit: AngleUnit,
     options: &Options,
-    observer: &mut dyn FnMut(&TraceEntry),
+    observer: &mut dyn FnMut(&TraceEntry) -> ControlFlow<()>,
 ) -> Result<Orientation, crate::Error> {
     options
         .validate()
@@ -306,7 +307,7 @@ pub fn orient_absolute_files(
     sigma_z: Option<f64>,
     angle_unit: AngleUnit,
     options: &Options,
-    observer: &mut dyn FnMut(&TraceEntry),
+    observer: &mut dyn FnMut(&TraceEntry) -> ControlFlow<()>,
 ) -> Result<Orientation, crate::Error> {
     let model = super::read_model_points(model_path)?;
     let control = super::read_control(control_path, sigma_xy, sigma_z)?;

@@ -7,6 +7,7 @@ use crate::geometry::{opk_matrix, opk_matrix_derivatives, FrameCamera, Mat3};
 use crate::io::Project;
 use crate::network::{adjust_model, NetworkGroup, NetworkModel, Residuals};
 use crate::robust::{GroupKind, Options, TraceEntry};
+use std::ops::ControlFlow;
 
 /// Unknowns bx (fixed), by, bz, omega, phi, kappa of the second image.
 pub const RELATIVE_NAMES: [&str; 6] = ["bx", "by", "bz", "omega", "phi", "kappa"];
@@ -120,7 +121,7 @@ pub fn orient_relative(
     first: &str,
     second: &str,
     options: &Options,
-    observer: &mut dyn FnMut(&TraceEntry),
+    observer: &mut dyn FnMut(&TraceEntry) -> ControlFlow<()>,
 ) -> Result<Orientation, crate::Error> {
     options
         .validate()

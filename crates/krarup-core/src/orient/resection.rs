@@ -5,6 +5,7 @@ use crate::geometry::FrameCamera;
 use crate::io::Project;
 use crate::network::{adjust_model, NetworkGroup, NetworkModel, Residuals};
 use crate::robust::{GroupKind, Options, TraceEntry};
+use std::ops::ControlFlow;
 
 /// Unknowns X0, Y0, Z0, omega, phi, kappa.
 pub const EO_NAMES: [&str; 6] = ["X0", "Y0", "Z0", "omega", "phi", "kappa"];
@@ -256,7 +257,7 @@ pub fn orient_resection(
     project: &Project,
     image: &str,
     options: &Options,
-    observer: &mut dyn FnMut(&TraceEntry),
+    observer: &mut dyn FnMut(&TraceEntry) -> ControlFlow<()>,
 ) -> Result<Orientation, crate::Error> {
     options
         .validate()

@@ -2,6 +2,7 @@ use super::*;
 use crate::geometry::{opk_matrix, FrameCamera};
 use crate::network::Residuals;
 use crate::robust::{Options, Status};
+use std::ops::ControlFlow;
 
 fn jacobian_check<R: Residuals>(r: &R, x: &[f64], steps: &[f64]) {
     let n = r.components();
@@ -113,7 +114,7 @@ fn absolute_orientation_finds_the_wrong_control_point() {
         &control,
         crate::io::AngleUnit::Rad,
         &Options::default(),
-        &mut |_| {},
+        &mut |_| ControlFlow::Continue(()),
     )
     .unwrap();
     let a = &o.network.adjustment;

@@ -3,6 +3,7 @@
 
 use rayon::prelude::*;
 use serde::Serialize;
+use std::ops::ControlFlow;
 
 use super::options::{Method, Options};
 use super::weight::{lp_weight, Estimator, WeightFunction};
@@ -200,6 +201,8 @@ pub enum Status {
     NoRedundancy,
     /// The method needs something the model cannot compute (redundancy numbers).
     Unsupported,
+    /// The observer asked to stop (Ctrl-C, a failing progress callback) after an iteration.
+    Interrupted,
 }
 
 impl Status {
@@ -212,6 +215,7 @@ impl Status {
             Status::Diverged => "diverged",
             Status::NoRedundancy => "no_redundancy",
             Status::Unsupported => "unsupported",
+            Status::Interrupted => "interrupted",
         }
     }
 
@@ -537,7 +541,7 @@ impl<M: Model> Runner<'_, M> {
         phase: Phase,
         iteration: usize,
         p: &[f64],
-        observer: &mut dyn FnMut(&TraceEntry),
+        observer: &mut dyn FnMut(&TraceEntry) -> ControlFlow<()>,
     ) -> Result<Iteration, ModelFailure> {
         self.iterate_with(phase, iteration, p, p, observer)
     }
@@ -549,7 +553,7 @@ impl<M: Model> Runner<'_, M> {
         iteration: usize,
         p: &[f64],
         sigma0_p: &[f64],
-        observer: &mut dyn FnMut(&TraceEntry),
+        observer: &mut dyn FnMut(&TraceEntry) -> ControlFlow<()>,
     ) -> Result<Iteration, ModelFailure> {
         let (floor, ceiling) = (
             self.opts.normal_weight_floor,
@@ -602,8 +606,14 @@ impl<M: Model> Runner<'_, M> {
             max_correction: step.max_correction,
             damped: step.damped,
         };
-        observer(&entry);
+        let wanted = observer(&entry);
         self.trace.push(entry);
+        if wanted.is_break() {
+            return Err(ModelFailure {
+                kind: Status::Interrupted,
+                message: format!("interrupted after {} iteration {iteration}", phase.name()),
+            });
+        }
         let stalled = self.opts.function_tolerance > 0.0
             && step.relative_decrease < self.opts.function_tolerance;
         Ok(if step.max_correction < self.tolerance || stalled {
@@ -616,7 +626,7 @@ impl<M: Model> Runner<'_, M> {
     fn least_squares(
         &mut self,
         iterations: usize,
-        observer: &mut dyn FnMut(&TraceEntry),
+        observer: &mut dyn FnMut(&TraceEntry) -> ControlFlow<()>,
     ) -> Result<bool, ModelFailure> {
         let ones = vec![1.0; self.groups.len()];
         for i in 1..=iterations {
@@ -727,7 +737,10 @@ impl<M: Model> Runner<'_, M> {
         ))
     }
 
-    fn danish(&mut self, observer: &mut dyn FnMut(&TraceEntry)) -> Result<bool, ModelFailure> {
+    fn danish(
+        &mut self,
+        observer: &mut dyn FnMut(&TraceEntry) -> ControlFlow<()>,
+    ) -> Result<bool, ModelFailure> {
         self.least_squares(self.opts.ls_iterations, observer)?;
         let drastic = self.opts.drastic();
         let entering = self.sigma0;
@@ -762,7 +775,7 @@ impl<M: Model> Runner<'_, M> {
     fn m_estimator(
         &mut self,
         e: Estimator,
-        observer: &mut dyn FnMut(&TraceEntry),
+        observer: &mut dyn FnMut(&TraceEntry) -> ControlFlow<()>,
     ) -> Result<bool, ModelFailure> {
         let phase = match e {
             Estimator::Huber { .. } => Phase::Huber,
@@ -785,7 +798,10 @@ impl<M: Model> Runner<'_, M> {
 
     /// Baarda's iterative data snooping: adjust by least squares; remove the group with the
     /// largest w-test above `snooping_critical`; repeat until none exceeds it.
-    fn snooping(&mut self, observer: &mut dyn FnMut(&TraceEntry)) -> Result<bool, ModelFailure> {
+    fn snooping(
+        &mut self,
+        observer: &mut dyn FnMut(&TraceEntry) -> ControlFlow<()>,
+    ) -> Result<bool, ModelFailure> {
         let n = self.groups.len();
         let sigma_ref = self.model.sigma_ref();
         let mut p = vec![1.0; n];
@@ -828,7 +844,10 @@ impl<M: Model> Runner<'_, M> {
         Ok(false)
     }
 
-    fn lp(&mut self, observer: &mut dyn FnMut(&TraceEntry)) -> Result<bool, ModelFailure> {
+    fn lp(
+        &mut self,
+        observer: &mut dyn FnMut(&TraceEntry) -> ControlFlow<()>,
+    ) -> Result<bool, ModelFailure> {
         self.least_squares(self.opts.ls_iterations, observer)?;
         let sigma_ref = self.model.sigma_ref();
         for i in 1..=self.opts.soft_max_iterations {
@@ -864,11 +883,12 @@ fn remaining_steps(phase: Phase, iteration: usize, opts: &Options) -> usize {
     }
 }
 
-/// Run the schedule of `opts.method` on `model`, calling `observer` after every iteration.
+/// Run the schedule of `opts.method` on `model`, calling `observer` after every iteration; the
+/// run stops with status `interrupted` after an iteration for which it returns `Break`.
 pub fn run_schedule<M: Model>(
     model: &mut M,
     opts: &Options,
-    observer: &mut dyn FnMut(&TraceEntry),
+    observer: &mut dyn FnMut(&TraceEntry) -> ControlFlow<()>,
 ) -> Adjustment {
     let groups = model.groups().to_vec();
     let mut offsets = Vec::with_capacity(groups.len() + 1);
@@ -1123,7 +1143,9 @@ mod tests {
     fn exact_data_keep_every_weight() {
         // sigma0 = 0: without the floor u = 0/0 and every group would be rejected.
         let mut m = Mean::new(vec![2.5; 12]);
-        let d = run_schedule(&mut m, &Options::default(), &mut |_| {});
+        let d = run_schedule(&mut m, &Options::default(), &mut |_| {
+            ControlFlow::Continue(())
+        });
         assert_eq!(d.status, Status::Converged);
         assert_eq!(d.sigma0, 0.0);
         assert!(d.gross.iter().all(|g| !g) && d.p.iter().all(|&p| p == 1.0));
@@ -1137,13 +1159,15 @@ mod tests {
             ..Options::default()
         };
         let mut m = Mean::new(sample());
-        let ls = run_schedule(&mut m, &opts, &mut |_| {});
+        let ls = run_schedule(&mut m, &opts, &mut |_| ControlFlow::Continue(()));
         assert_eq!(ls.status, Status::Converged);
         assert!(ls.gross.iter().all(|g| !g));
         assert!(ls.sigma0 > 3.0, "least squares sigma0 {}", ls.sigma0);
 
         let mut m = Mean::new(sample());
-        let d = run_schedule(&mut m, &Options::default(), &mut |_| {});
+        let d = run_schedule(&mut m, &Options::default(), &mut |_| {
+            ControlFlow::Continue(())
+        });
         assert_eq!(d.status, Status::Converged);
         let flagged: Vec<usize> = (0..40).filter(|&i| d.gross[i]).collect();
         assert_eq!(flagged, vec![7]);
@@ -1161,7 +1185,9 @@ mod tests {
     #[test]
     fn trace_follows_the_phases() {
         let mut m = Mean::new(sample());
-        let d = run_schedule(&mut m, &Options::default(), &mut |_| {});
+        let d = run_schedule(&mut m, &Options::default(), &mut |_| {
+            ControlFlow::Continue(())
+        });
         let phases: Vec<Phase> = d.trace.iter().map(|t| t.phase).collect();
         let ls = phases
             .iter()
@@ -1215,7 +1241,7 @@ mod tests {
             ..Options::default()
         };
         let mut m = Mean::new(sample());
-        let d = run_schedule(&mut m, &opts, &mut |_| {});
+        let d = run_schedule(&mut m, &opts, &mut |_| ControlFlow::Continue(()));
         assert!(d.trace.iter().any(|t| t.phase == Phase::Lp));
         let flagged: Vec<usize> = (0..40).filter(|&i| d.gross[i]).collect();
         assert_eq!(flagged, vec![7]);
@@ -1339,6 +1365,37 @@ mod tests {
         (0..a.gross.len()).filter(|&i| a.gross[i]).collect()
     }
 
+    #[test]
+    fn an_observer_that_breaks_stops_the_run_after_that_iteration() {
+        let mut m = line(&[(3, 9.0), (17, -14.0), (25, 20.0)]);
+        let mut seen = 0;
+        let a = run_schedule(&mut m, &with_method(Method::Danish), &mut |t| {
+            seen += 1;
+            if t.phase == Phase::Drastic {
+                ControlFlow::Break(())
+            } else {
+                ControlFlow::Continue(())
+            }
+        });
+        assert_eq!(a.status, Status::Interrupted);
+        assert!(!a.status.ran());
+        assert_eq!(a.status.name(), "interrupted");
+        // the least-squares iterations and the first drastic one, then nothing more
+        let ls = a
+            .trace
+            .iter()
+            .filter(|t| t.phase == Phase::LeastSquares)
+            .count();
+        assert!(ls >= 1);
+        assert_eq!(seen, ls + 1);
+        assert_eq!(a.trace.len(), seen);
+        assert_eq!(a.trace[ls].phase, Phase::Drastic);
+        assert_eq!(
+            a.message.as_deref(),
+            Some("interrupted after drastic iteration 1")
+        );
+    }
+
     fn with_method(method: Method) -> Options {
         Options {
             method,
@@ -1366,7 +1423,9 @@ mod tests {
                 continue;
             }
             let mut m = line(&[(12, 15.0)]);
-            let a = run_schedule(&mut m, &with_method(method), &mut |_| {});
+            let a = run_schedule(&mut m, &with_method(method), &mut |_| {
+                ControlFlow::Continue(())
+            });
             // lp and l1 creep towards their vertex solution: 10 iterations do not settle them
             let slow = matches!(method, Method::Lp | Method::L1);
             let ok = a.status == Status::Converged || slow && a.status.ran();
@@ -1389,7 +1448,9 @@ mod tests {
     fn every_method_leaves_clean_data_alone() {
         for method in Method::ALL {
             let mut m = line(&[]);
-            let a = run_schedule(&mut m, &with_method(method), &mut |_| {});
+            let a = run_schedule(&mut m, &with_method(method), &mut |_| {
+                ControlFlow::Continue(())
+            });
             let slow = matches!(method, Method::Lp | Method::L1);
             let ok = a.status == Status::Converged || slow && a.status.ran();
             assert!(ok, "{method}: {:?}", a.status);
@@ -1408,7 +1469,9 @@ mod tests {
         ];
         for (method, phase) in cases {
             let mut m = line(&[(5, 12.0)]);
-            let a = run_schedule(&mut m, &with_method(method), &mut |_| {});
+            let a = run_schedule(&mut m, &with_method(method), &mut |_| {
+                ControlFlow::Continue(())
+            });
             let n_ls = a
                 .trace
                 .iter()
@@ -1428,7 +1491,9 @@ mod tests {
     fn danish_redundancy_fails_cleanly_without_redundancy_numbers() {
         for method in [Method::DanishRedundancy, Method::Snooping] {
             let mut m = Mean::new(sample());
-            let a = run_schedule(&mut m, &with_method(method), &mut |_| {});
+            let a = run_schedule(&mut m, &with_method(method), &mut |_| {
+                ControlFlow::Continue(())
+            });
             assert_eq!(a.status, Status::Unsupported, "{method}");
             assert_eq!(a.status.name(), "unsupported");
             let msg = a.message.unwrap_or_default();
@@ -1547,12 +1612,14 @@ mod tests {
         // block's mean. Scaled by it, the full-weight standardization gives the literal u as
         // long as the weights stay uniform; only the reduced blunder's u differs (its own
         // weight no longer moves it), and both methods flag it alone.
-        let literal = run_schedule(&mut Mean::new(sample()), &Options::default(), &mut |_| {});
+        let literal = run_schedule(&mut Mean::new(sample()), &Options::default(), &mut |_| {
+            ControlFlow::Continue(())
+        });
         let opts = with_method(Method::DanishRedundancy);
         let variant = run_schedule(
             &mut MeanWithRedundancy(Mean::new(sample())),
             &opts,
-            &mut |_| {},
+            &mut |_| ControlFlow::Continue(()),
         );
         assert_eq!(variant.status, Status::Converged, "{:?}", variant.message);
         assert_eq!(flagged(&variant), vec![7]);
@@ -1590,18 +1657,22 @@ mod tests {
         // A blunder on the leverage point hides in its small residual: the literal u is small.
         let opts = with_method(Method::DanishRedundancy);
         let mut m = line(&[(30, 12.0)]);
-        let a = run_schedule(&mut m, &opts, &mut |_| {});
+        let a = run_schedule(&mut m, &opts, &mut |_| ControlFlow::Continue(()));
         assert_eq!(a.status, Status::Converged);
         assert_eq!(flagged(&a), vec![30], "u {:?}", a.u);
         let mut m = line(&[(30, 12.0)]);
-        let d = run_schedule(&mut m, &Options::default(), &mut |_| {});
+        let d = run_schedule(&mut m, &Options::default(), &mut |_| {
+            ControlFlow::Continue(())
+        });
         assert!(flagged(&d) != vec![30], "literal danish {:?}", d.u);
     }
 
     #[test]
     fn snooping_removes_the_planted_blunders_one_per_round() {
         let mut m = line(&[(3, 9.0), (17, -14.0), (25, 20.0)]);
-        let a = run_schedule(&mut m, &with_method(Method::Snooping), &mut |_| {});
+        let a = run_schedule(&mut m, &with_method(Method::Snooping), &mut |_| {
+            ControlFlow::Continue(())
+        });
         assert_eq!(a.status, Status::Converged, "{:?}", a.message);
         assert_eq!(flagged(&a), vec![3, 17, 25]);
         for g in [3, 17, 25] {
@@ -1627,7 +1698,7 @@ mod tests {
             snooping_max_rounds: 1,
             ..with_method(Method::Snooping)
         };
-        let b = run_schedule(&mut m, &one, &mut |_| {});
+        let b = run_schedule(&mut m, &one, &mut |_| ControlFlow::Continue(()));
         assert_eq!(b.status, Status::NotConverged);
         assert_eq!(flagged(&b), vec![25]);
     }

@@ -12,6 +12,7 @@ use crate::io::ColmapModel;
 use crate::problem::BlockError;
 use crate::robust::{run_schedule, IntrinsicsChoice, Options, TraceEntry};
 use crate::Error;
+use std::ops::ControlFlow;
 
 /// The COLMAP camera models; pose parameters [w (angle-axis), t].
 pub struct ColmapProjector {
@@ -214,7 +215,7 @@ pub fn adjust_colmap(
     mut model: ColmapModel,
     options: &Options,
     sigma: f64,
-    observer: &mut dyn FnMut(&TraceEntry),
+    observer: &mut dyn FnMut(&TraceEntry) -> ControlFlow<()>,
 ) -> Result<Outcome, Error> {
     options.validate().map_err(BlockError::Options)?;
     model.validate()?;
@@ -460,7 +461,10 @@ mod tests {
             method: Method::LeastSquares,
             ..crate::io::colmap_options()
         };
-        let out = adjust_colmap(model.clone(), &options, 1.0, &mut |_| {}).unwrap();
+        let out = adjust_colmap(model.clone(), &options, 1.0, &mut |_| {
+            ControlFlow::Continue(())
+        })
+        .unwrap();
         assert_eq!(out.adjustment.status, Status::Converged);
         assert!(out.image_cost(false) < 1e-12);
         let Scene::Colmap(adjusted) = &out.scene else {
@@ -494,7 +498,7 @@ mod tests {
             }
         }
         one.points[0].track.truncate(1);
-        match adjust_colmap(one, &options, 1.0, &mut |_| {}) {
+        match adjust_colmap(one, &options, 1.0, &mut |_| ControlFlow::Continue(())) {
             Err(Error::Block(BlockError::SingleRay(point))) => assert_eq!(point, "1000"),
             other => panic!("{:?}", other.map(|o| o.adjustment.status)),
         }

@@ -24,12 +24,13 @@ use crate::geometry::{
 use crate::io::BalProblem;
 use crate::problem::{Block, BlockError};
 use crate::robust::{run_schedule, DatumChoice, Options, TraceEntry};
+use std::ops::ControlFlow;
 
 /// Adjust `block` with `options`, calling `observer` after each iteration.
 pub fn adjust(
     mut block: Block,
     options: &Options,
-    observer: &mut dyn FnMut(&TraceEntry),
+    observer: &mut dyn FnMut(&TraceEntry) -> ControlFlow<()>,
 ) -> Result<Outcome, BlockError> {
     options.validate().map_err(BlockError::Options)?;
     block.check_geometry_with(options.datum == DatumChoice::Control)?;
@@ -84,7 +85,7 @@ pub fn adjust_bal(
     mut bal: BalProblem,
     options: &Options,
     sigma: f64,
-    observer: &mut dyn FnMut(&TraceEntry),
+    observer: &mut dyn FnMut(&TraceEntry) -> ControlFlow<()>,
 ) -> Result<Outcome, BlockError> {
     options.validate().map_err(BlockError::Options)?;
     let problem = SchurProblem::structure_from_motion(
