@@ -438,11 +438,15 @@ impl PyResult_ {
     /// files of the model, text or binary as read, into the folder `path`).
     fn export(&self, py: Python<'_>, path: PathBuf) -> PyResult<()> {
         match &self.outcome.scene {
-            krarup_core::Scene::Bal(b) => errors::detached(py, || krarup_core::io::write_bal(&path, b))?
-                .map_err(|m| errors::to_py(Error::Output(m))),
-            krarup_core::Scene::Colmap(m) => errors::detached(py, || krarup_core::io::write_colmap(&path, m, m.format))?
-                .map(|_| ())
-                .map_err(|m| errors::to_py(Error::Output(m))),
+            krarup_core::Scene::Bal(b) => {
+                errors::detached(py, || krarup_core::io::write_bal(&path, b))?
+                    .map_err(|m| errors::to_py(Error::Output(m)))
+            }
+            krarup_core::Scene::Colmap(m) => {
+                errors::detached(py, || krarup_core::io::write_colmap(&path, m, m.format))?
+                    .map(|_| ())
+                    .map_err(|m| errors::to_py(Error::Output(m)))
+            }
             krarup_core::Scene::Block(_) => Err(errors::OutputError::new_err(
                 "export writes BAL and COLMAP models; a project's adjusted values are in the results folder",
             )),
@@ -546,6 +550,34 @@ fn default_options(py: Python<'_>) -> PyResult<Bound<'_, PyAny>> {
     options_dict(py, &Options::default())
 }
 
+/// Run `work` on a worker thread while this thread, Python's, waits and looks for signals:
+/// Python runs its handlers (KeyboardInterrupt) only on the main thread. On a signal `work`'s
+/// stop flag is set, and the handler's exception comes back with `work`'s result.
+fn until_signal<T: Send>(work: impl FnOnce(&AtomicBool) -> T + Send) -> (T, Option<PyErr>) {
+    let stop = AtomicBool::new(false);
+    let mut signal_error = None;
+    std::thread::scope(|scope| {
+        let (done, finished) = mpsc::channel::<()>();
+        let worker = scope.spawn(|| {
+            let _done = done; // dropped when the work ends, however it ends
+            work(&stop)
+        });
+        while let Err(mpsc::RecvTimeoutError::Timeout) =
+            finished.recv_timeout(Duration::from_millis(20))
+        {
+            if let Err(e) = Python::attach(|py| py.check_signals()) {
+                signal_error = Some(e);
+                stop.store(true, Ordering::Relaxed);
+                break;
+            }
+        }
+        let result = worker
+            .join()
+            .unwrap_or_else(|panic| std::panic::resume_unwind(panic));
+        (result, signal_error)
+    })
+}
+
 /// The adjustment of one input, with its errors located in its file or folder.
 fn run_adjustment(
     input: &Input,
@@ -582,50 +614,27 @@ fn adjust(
     }
     options.validate().map_err(errors::OptionsError::new_err)?;
     let pool = rayon_pool(threads.unwrap_or(0))?;
-    // The schedule runs on a worker thread while this one, Python's thread, waits and looks
-    // for signals: Python runs its handlers (KeyboardInterrupt) only on the main thread.
-    let stop = AtomicBool::new(false);
     let mut callback_error: Option<PyErr> = None;
-    let mut signal_error: Option<PyErr> = None;
-    let outcome = errors::detached(py, || {
-        std::thread::scope(|scope| {
-            let (done, finished) = mpsc::channel::<()>();
-            let worker = scope.spawn(|| {
-                let _done = done; // dropped when the work ends, however it ends
-                pool.install(|| {
-                    let mut observer = |t: &krarup_core::TraceEntry| {
-                        if let Some(cb) = &progress {
-                            Python::attach(|py| {
-                                if callback_error.is_none() {
-                                    if let Err(e) =
-                                        trace_dict(py, t).and_then(|d| cb.call1(py, (d,)))
-                                    {
-                                        callback_error = Some(e);
-                                    }
-                                }
-                            });
+    let (outcome, signal_error) = errors::detached(py, || {
+        until_signal(|stop| {
+            pool.install(|| {
+                let mut observer = |t: &krarup_core::TraceEntry| {
+                    if let Some(cb) = &progress {
+                        let called =
+                            Python::attach(|py| trace_dict(py, t).and_then(|d| cb.call1(py, (d,))));
+                        if let Err(e) = called {
+                            callback_error = Some(e);
+                            return ControlFlow::Break(());
                         }
-                        if callback_error.is_some() || stop.load(Ordering::Relaxed) {
-                            ControlFlow::Break(())
-                        } else {
-                            ControlFlow::Continue(())
-                        }
-                    };
-                    run_adjustment(&project.inner, &options, &mut observer)
-                })
-            });
-            while let Err(mpsc::RecvTimeoutError::Timeout) =
-                finished.recv_timeout(Duration::from_millis(20))
-            {
-                if let Err(e) = Python::attach(|py| py.check_signals()) {
-                    signal_error = Some(e);
-                    stop.store(true, Ordering::Relaxed);
-                    break;
-                }
-            }
-            worker
-                .join()
-                .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
+                    }
+                    if stop.load(Ordering::Relaxed) {
+                        ControlFlow::Break(())
+                    } else {
+                        ControlFlow::Continue(())
+                    }
+                };
+                run_adjustment(&project.inner, &options, &mut observer)
+            })
         })
     })?;
     if let Some(e) = signal_error.or(callback_error) {
