@@ -14,7 +14,7 @@ It then runs `krarup.adjust(method="danish")` with each `ls_iterations` of `--ls
 the planted errors found, missed and the good observations flagged, the time, and the
 iterations; and the same for least squares with the flags of its `u` above the soft bound.
 
-    python benchmarks/bal_planted.py                      # the three problems in shared/data/bal
+    python benchmarks/bal_planted.py                      # the three real BAL problems
     python benchmarks/bal_planted.py --problems FILE --ls-iterations 100 3 5 --seed 2
 """
 
@@ -37,7 +37,10 @@ from bal_vs_peers import BalProblem, bal_residuals, load_bal  # noqa: E402
 
 import krarup  # noqa: E402
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "bal"
+sys.path.insert(0, str(Path(__file__).parent))
+from data import SOURCES, data_dir  # noqa: E402
+
+DATA = data_dir("bal")
 
 
 def write_bal(path: Path, prob: BalProblem, observed: np.ndarray) -> None:
@@ -138,7 +141,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args()
     if not args.problems:
-        sys.exit(f"no BAL problems found in {DATA}; pass --problems")
+        sys.exit(f"no BAL problems in {DATA}; pass --problems, or fetch them: {SOURCES['bal']}")
     for path in args.problems:
         run(path, args)
 

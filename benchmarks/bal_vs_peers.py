@@ -1,8 +1,8 @@
 """Benchmark: krarup against Ceres and scipy on "Bundle Adjustment in the Large" problems.
 
-For each BAL problem (default: the three files in /work/shared/data/bal) and each thread count
-(default 1 and 2), the program runs one solver after another, each in a fresh child process
-started with ``multiprocessing``'s spawn method, and measures:
+For each BAL problem (default: the three real problems found by benchmarks/data.py) and each
+thread count (default 1 and 2), the program runs one solver after another, each in a fresh
+child process started with ``multiprocessing``'s spawn method, and measures:
 
 * krarup least squares: ``krarup.read_bal(path)``, then ``krarup.adjust(project,
   method="least_squares", threads=T)``, once with the default linear solver and once each with
@@ -106,7 +106,10 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-DATA_DIR = Path("/work/shared/data/bal")
+sys.path.insert(0, str(Path(__file__).parent))
+from data import SOURCES, data_dir  # noqa: E402
+
+DATA_DIR = data_dir("bal")
 NICKNAMES = {
     "problem-49-7776-pre": "Ladybug",
     "problem-21-11315-pre": "Trafalgar",
@@ -1057,7 +1060,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     if not args.problems:
-        parser.error(f"no BAL files given and none in {DATA_DIR}")
+        parser.error(f"no BAL files given and none in {DATA_DIR}; fetch them from {SOURCES['bal']}")
     if min(args.threads) < 1 or args.repeat < 1:
         parser.error("--threads and --repeat must be >= 1")
     args.krarup_set = parse_settings(args.krarup_set)

@@ -1,6 +1,6 @@
 """Benchmark: krarup against Ceres on COLMAP sparse models.
 
-For each COLMAP model (default: the Statue of Liberty model of /work/shared/data/colmap,
+For each COLMAP model (default: the Statue of Liberty model found by benchmarks/data.py,
 unpacked into a temporary folder), each configuration and each thread count (default 1 and
 2), the program runs one solver after another, each in a fresh child process (spawn), on the
 same model and the same starting values:
@@ -62,8 +62,9 @@ from bal_vs_peers import (
     time_ceres,
     time_krarup,
 )
+from data import require
 
-STATUE = Path("/work/shared/data/colmap/StatueOfLiberty-sparse-06a8452a.tar.bz2")
+STATUE = "colmap/StatueOfLiberty-sparse-06a8452a.tar.bz2"  # found by data.require
 CONFIGS = {
     "poses": {"krarup": {}, "ceres": (False, False, False)},
     "intrinsics": {"krarup": {"intrinsics": "all"}, "ceres": (True, True, True)},
@@ -179,7 +180,7 @@ def run_ceres(
 
 
 def statue_model(tmp: str) -> str:
-    with tarfile.open(STATUE) as archive:
+    with tarfile.open(require(STATUE)) as archive:
         archive.extractall(tmp, filter="data")
     return str(next(Path(tmp).glob("*/sparse/0")))
 

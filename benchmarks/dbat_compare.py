@@ -1,4 +1,4 @@
-"""krarup against DBAT's own reports on the DBAT projects in shared/data/photogrammetry.
+"""krarup against DBAT's own reports on the DBAT projects (benchmarks/README.md, "Data").
 
 Reads the PhotoModeler text export (camera, images, 2D measurements in pixels) and the
 control-point file of a project, writes it as a krarup project (image coordinates converted to
@@ -8,18 +8,22 @@ option, and prints krarup's figures next to those of DBAT's report: sigma0 (pixe
 redundancy, numbers of observations and parameters, and the standard deviations of every
 projection centre and angle.
 
-    python benchmarks/dbat_compare.py [--data ../shared/data/photogrammetry] [--markdown]
+    python benchmarks/dbat_compare.py [--data DIR] [--markdown]
 """
 
 from __future__ import annotations
 
 import argparse
 import re
+import sys
 import tarfile
 import tempfile
 from pathlib import Path
 
 import krarup
+
+sys.path.insert(0, str(Path(__file__).parent))
+from data import SOURCES, data_dir  # noqa: E402
 
 PROJECTS = [
     # (name, PhotoModeler export, control file, DBAT report), paths inside the archives
@@ -183,10 +187,19 @@ def read_report(path: Path) -> dict:
     return out
 
 
+ARCHIVES = ("dbat-data-subset.tar.bz2", "dbat-reports-prague2016.tar.bz2")
+
+
 def compare(data: Path, markdown: bool) -> None:
+    missing = [a for a in ARCHIVES if not (data / a).is_file()]
+    if missing:
+        sys.exit(
+            f"missing data: {', '.join(missing)} in {data}; fetch them from "
+            f"{SOURCES['photogrammetry']} (benchmarks/README.md, 'Data'), or pass --data DIR"
+        )
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        for archive in ("dbat-data-subset.tar.bz2", "dbat-reports-prague2016.tar.bz2"):
+        for archive in ARCHIVES:
             with tarfile.open(data / archive) as tar:
                 tar.extractall(tmp, filter="data")
         for name, export, control, report, approximations in PROJECTS:
@@ -258,9 +271,8 @@ def compare(data: Path, markdown: bool) -> None:
 
 
 def main() -> None:
-    here = Path(__file__).resolve().parent
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    default = here.parent.parent / "shared/data/photogrammetry"
+    default = data_dir("photogrammetry")
     parser.add_argument("--data", type=Path, default=default, help="the two DBAT archives")
     parser.add_argument("--markdown", action="store_true", help="print Markdown tables")
     args = parser.parse_args()
