@@ -4,6 +4,7 @@ import argparse
 import csv
 import json
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -216,3 +217,19 @@ def test_command_line(tmp_path, capsys):
     assert truth["seed"] == 7 and truth["options"]["noise"] is False
     assert truth["counts"]["image_errors"] == 2
     assert run_from_args(args) == 2  # folder now not empty
+
+
+def test_the_demo_readme_command_regenerates_the_bundled_demo_byte_for_byte(tmp_path):
+    from krarup import cli
+
+    demo = Path(cli.__file__).parent / "examples" / "demo"
+    lines = (demo / "README.md").read_text().splitlines()
+    (command,) = [s.strip() for s in lines if s.strip().startswith("krarup simulate DEMO")]
+    out = tmp_path / "demo"
+    argv = [str(out) if a == "DEMO" else a for a in command.split()[1:]]
+    assert cli.main(argv) == 0
+    written = sorted(f.name for f in out.iterdir())
+    bundled = sorted(f.name for f in demo.iterdir() if f.name != "README.md")
+    assert written == bundled
+    for name in written:
+        assert (out / name).read_bytes() == (demo / name).read_bytes(), name

@@ -2,7 +2,6 @@
 //! counts; then one line per observation (camera, point, x, y); then the nine parameters of
 //! each camera and the three coordinates of each point, whitespace separated.
 
-use std::io::Read;
 use std::path::{Path, PathBuf};
 
 use super::table::InputError;
@@ -91,18 +90,16 @@ pub fn read_bal(path: &Path) -> Result<BalProblem, InputError> {
     let raw = std::fs::read(path)
         .map_err(|e| InputError::new(path, None, None, format!("cannot read the file: {e}")))?;
     let text = if path.extension().is_some_and(|e| e == "bz2") {
-        let mut s = String::new();
-        bzip2::read::BzDecoder::new(raw.as_slice())
-            .read_to_string(&mut s)
-            .map_err(|e| {
-                InputError::new(
-                    path,
-                    None,
-                    None,
-                    format!("cannot decompress the bzip2 file: {e}"),
-                )
-            })?;
-        s
+        let bytes = super::bz2::decompress(&raw, usize::MAX).map_err(|e| {
+            InputError::new(
+                path,
+                None,
+                None,
+                format!("cannot decompress the bzip2 file: {e}"),
+            )
+        })?;
+        String::from_utf8(bytes)
+            .map_err(|_| InputError::new(path, None, None, "the file is not text"))?
     } else {
         String::from_utf8(raw)
             .map_err(|_| InputError::new(path, None, None, "the file is not text"))?

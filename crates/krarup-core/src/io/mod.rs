@@ -2,6 +2,7 @@
 //! results folder (FORMAT.md).
 
 mod bal;
+mod bz2;
 mod colmap;
 mod project;
 mod results;
