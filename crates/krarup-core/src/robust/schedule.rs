@@ -1025,6 +1025,36 @@ fn finish<M: Model>(runner: Runner<'_, M>, outcome: Result<bool, ModelFailure>) 
         }
         (_, None) => no_final_weights(),
     };
+    // Final weights that leave no redundancy, or a sigma0 that is not a number, are a failed
+    // run for every method: nothing can be said about the observations they flag.
+    let final_failure = if !status.ran() {
+        None
+    } else if redundancy <= 0 {
+        let flagged = gross.iter().filter(|&&x| x).count();
+        Some((
+            Status::NoRedundancy,
+            format!(
+                "the final weights leave redundancy n' - u = {redundancy}, not positive: \
+                 {flagged} of {n} groups are flagged as gross errors and too few observations \
+                 keep a weight of at least {} to estimate sigma0",
+                opts.sigma0_min_weight
+            ),
+        ))
+    } else if !sigma0.is_finite() {
+        Some((
+            Status::Diverged,
+            format!("the final sigma0 is not finite ({sigma0}) with redundancy {redundancy}"),
+        ))
+    } else {
+        None
+    };
+    let (status, message, u, p, gross, sigma0, redundancy) = match final_failure {
+        Some((kind, text)) => {
+            let (u, p, gross, s, red) = no_final_weights();
+            (kind, Some(text), u, p, gross, s, red)
+        }
+        None => (status, message, u, p, gross, sigma0, redundancy),
+    };
     let resolved = runner.model.resolved(&p);
     let offsets = runner.offsets.clone();
     Adjustment {
@@ -1137,6 +1167,33 @@ mod tests {
             .collect();
         obs[7] += 25.0;
         obs
+    }
+
+    #[test]
+    fn final_weights_without_redundancy_are_a_failure_for_every_method() {
+        // Lp flags relative to sigma_ref: residuals of about 100 sigma_ref flag every group,
+        // which leaves no observation for sigma0 (redundancy 0 - 1 = -1).
+        let obs: Vec<f64> = (0..12).map(|i| 100.0 * (i % 2) as f64).collect();
+        let opts = Options {
+            method: Method::Lp,
+            lp_norm: 2.0,
+            ..Options::default()
+        };
+        let mut m = Mean::new(obs.clone());
+        let d = run_schedule(&mut m, &opts, &mut |_| ControlFlow::Continue(()));
+        assert_eq!(d.status, Status::NoRedundancy, "{:?}", d.message);
+        let message = d.message.unwrap_or_default();
+        assert!(message.contains("redundancy n' - u = -1"), "{message}");
+        assert!(message.contains("12 of 12 groups are flagged"), "{message}");
+        assert!(d.gross.iter().all(|g| !g) && d.sigma0.is_finite() && d.redundancy > 0);
+        // The same data with a method whose final weights keep enough observations ran.
+        let mut m = Mean::new(obs);
+        let opts = Options {
+            method: Method::LeastSquares,
+            ..Options::default()
+        };
+        let d = run_schedule(&mut m, &opts, &mut |_| ControlFlow::Continue(()));
+        assert!(d.status.ran(), "{:?}", d.status);
     }
 
     #[test]
