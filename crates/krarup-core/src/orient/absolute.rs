@@ -165,6 +165,9 @@ pub fn closed_form_similarity(pairs: &[([f64; 3], [f64; 3])]) -> Result<[f64; 7]
                 .into(),
         );
     }
+    if let Some(message) = mirrored(&s, ssm, ssg, n) {
+        return Err(message);
+    }
     let [[sxx, sxy, sxz], [syx, syy, syz], [szx, szy, szz]] = s;
     let horn = [
         [sxx + syy + szz, syz - szy, szx - sxz, sxy - syx],
@@ -204,6 +207,45 @@ pub fn closed_form_similarity(pairs: &[([f64; 3], [f64; 3])]) -> Result<[f64; 7]
         cg[1] - scale * rm[1],
         cg[2] - scale * rm[2],
     ])
+}
+
+/// The model is mirrored relative to the control when the best orthogonal fit of the centred
+/// points is a reflection (det -1) that fits clearly better than every rotation: no similarity
+/// can fit it, and the rotation closest to it would flag good control as gross errors.
+/// `s` is the cross-covariance sum of model (rows) and ground (columns) coordinates, `ssm`
+/// and `ssg` their centred sums of squares, `n` the number of points.
+fn mirrored(s: &Mat3, ssm: f64, ssg: f64, n: f64) -> Option<String> {
+    let det = s[0][0] * (s[1][1] * s[2][2] - s[1][2] * s[2][1])
+        - s[0][1] * (s[1][0] * s[2][2] - s[1][2] * s[2][0])
+        + s[0][2] * (s[1][0] * s[2][1] - s[1][1] * s[2][0]);
+    if !(det < 0.0) {
+        return None;
+    }
+    // Singular values of s: the best trace of Q^T s is s1 + s2 + s3 over all orthogonal Q,
+    // s1 + s2 - s3 over rotations; with the optimal scale the sum of squares is
+    // ssg - trace^2 / ssm.
+    let sts: Mat3 = std::array::from_fn(|i| {
+        std::array::from_fn(|j| (0..3).map(|k| s[k][i] * s[k][j]).sum())
+    });
+    let (ev, _) = symmetric_eigen(sts);
+    let sv: [f64; 3] = std::array::from_fn(|k| ev[k].max(0.0).sqrt());
+    let (small, rest) = (sv[0], sv[1] + sv[2]);
+    let rss_reflection = (ssg - (rest + small).powi(2) / ssm).max(0.0);
+    let rss_rotation = (ssg - (rest - small).powi(2) / ssm).max(0.0);
+    let gain = rss_rotation - rss_reflection;
+    // Coplanar control cannot tell a reflection across its plane from a rotation (small = 0).
+    if gain > 1e-12 * ssg && rss_reflection < 0.25 * rss_rotation {
+        let rms = |rss: f64| (rss / n).sqrt();
+        return Some(format!(
+            "the model is mirrored relative to the control (reflection, det -1): its mirror \
+             image fits the control with an RMS of {:.4}, the best rotation only with {:.4} \
+             (ground units); no similarity fits a mirrored model: check the handedness of the \
+             model coordinates (one axis reversed, or X and Y swapped)",
+            rms(rss_reflection),
+            rms(rss_rotation)
+        ));
+    }
+    None
 }
 
 /// Absolute orientation of the model points `model` to `control`; angles reported in
@@ -314,4 +356,61 @@ pub fn orient_absolute_files(
     let mut o = orient_absolute(&model, &control, angle_unit, options, observer)?;
     o.inputs = vec![model_path.to_path_buf(), control_path.to_path_buf()];
     Ok(o)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pairs(mirror: bool) -> Vec<([f64; 3], [f64; 3])> {
+        let r = opk_matrix(0.05, -0.03, 0.9);
+        let ground = [
+            [0.0, 0.0, 10.0],
+            [100.0, 5.0, 12.0],
+            [95.0, 110.0, 30.0],
+            [-5.0, 90.0, 18.0],
+            [50.0, 50.0, 45.0],
+            [20.0, 70.0, 5.0],
+        ];
+        ground
+            .iter()
+            .map(|g| {
+                let d: [f64; 3] = std::array::from_fn(|k| (g[k] - [40.0, 50.0, 20.0][k]) / 2.0);
+                // model = R^T (ground - shift) / scale, with X reversed for the mirror
+                let mut m: [f64; 3] =
+                    std::array::from_fn(|i| (0..3).map(|k| r[k][i] * d[k]).sum());
+                if mirror {
+                    m[0] = -m[0];
+                }
+                (m, *g)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_mirrored_model_is_refused_and_a_rotated_one_is_not() {
+        let x = closed_form_similarity(&pairs(false)).unwrap();
+        assert!((x[0] - 2.0).abs() < 1e-9, "scale {}", x[0]);
+        let err = closed_form_similarity(&pairs(true)).unwrap_err();
+        assert!(
+            err.contains("mirrored relative to the control (reflection, det -1)"),
+            "{err}"
+        );
+        assert!(err.contains("RMS of 0.0000,"), "{err}");
+    }
+
+    #[test]
+    fn coplanar_control_is_not_called_mirrored() {
+        // Flat control: a reflection across its plane is a rotation's equal, not a mirror.
+        let mut p = pairs(true);
+        for (m, g) in &mut p {
+            m[2] = 0.0;
+            g[2] = 0.0;
+        }
+        let result = closed_form_similarity(&p);
+        assert!(
+            result.as_ref().map_or_else(|e| !e.contains("mirrored"), |_| true),
+            "{result:?}"
+        );
+    }
 }
