@@ -691,9 +691,296 @@ impl Options {
     }
 }
 
+/// One option as `krarup options` lists it: its name, the values it accepts and what it means
+/// (the default comes from [`Options::default`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct OptionInfo {
+    /// The name of [`Options::set`].
+    pub name: &'static str,
+    /// The values [`Options::set`] and [`Options::validate`] accept.
+    pub range: &'static str,
+    /// What it does, in one line.
+    pub meaning: &'static str,
+}
+
+/// Every option, in the order of [`Options::NAMES`].
+pub const OPTION_TABLE: [OptionInfo; 48] = [
+        OptionInfo {
+            name: "method",
+            range: "danish | least_squares | lp | danish_redundancy | snooping | huber | tukey | cauchy | igg3 | l1",
+            meaning: "the reweighting method",
+        },
+        OptionInfo {
+            name: "ls_iterations",
+            range: "whole >= 0 (>= 1 but for least_squares, snooping)",
+            meaning: "least-squares iterations before the reweighting phases",
+        },
+        OptionInfo {
+            name: "ls_max_iterations",
+            range: "whole >= 1",
+            meaning: "iteration limit of the method least_squares",
+        },
+        OptionInfo {
+            name: "drastic_iterations",
+            range: "whole >= 0 (>= 1 for danish methods)",
+            meaning: "iterations of the drastic phase",
+        },
+        OptionInfo {
+            name: "drastic_extra_decrease",
+            range: "[0, 1)",
+            meaning: "one extra drastic iteration when sigma0 fell by more than this fraction",
+        },
+        OptionInfo {
+            name: "soft_max_iterations",
+            range: "whole >= 1",
+            meaning: "iteration limit of the soft phase (and of every reweighting phase)",
+        },
+        OptionInfo {
+            name: "drastic_k",
+            range: "> 0",
+            meaning: "k of the drastic weight function",
+        },
+        OptionInfo {
+            name: "drastic_a",
+            range: "> 0",
+            meaning: "a of the drastic weight function",
+        },
+        OptionInfo {
+            name: "drastic_poly",
+            range: "> 0",
+            meaning: "u where the drastic function turns polynomial",
+        },
+        OptionInfo {
+            name: "soft_k",
+            range: "> 0",
+            meaning: "k of the soft weight function",
+        },
+        OptionInfo {
+            name: "soft_a",
+            range: "> 0",
+            meaning: "a of the soft weight function",
+        },
+        OptionInfo {
+            name: "soft_poly",
+            range: "> 0",
+            meaning: "u where the soft function turns polynomial",
+        },
+        OptionInfo {
+            name: "weight_one_below",
+            range: ">= 0",
+            meaning: "below this standardized residual the weight is one",
+        },
+        OptionInfo {
+            name: "exp_coefficient",
+            range: "> 0",
+            meaning: "coefficient of the exponential",
+        },
+        OptionInfo {
+            name: "poly_coefficient",
+            range: "> 0",
+            meaning: "numerator of the polynomial tail",
+        },
+        OptionInfo {
+            name: "continuous_tail",
+            range: "true | false",
+            meaning: "keep the exponential beyond the polynomial threshold",
+        },
+        OptionInfo {
+            name: "multiplier_two_rays",
+            range: "> 0",
+            meaning: "residual multiplier for image points of two-ray points (drastic phase)",
+        },
+        OptionInfo {
+            name: "multiplier_three_rays",
+            range: "> 0",
+            meaning: "residual multiplier for image points of three-ray points (drastic phase)",
+        },
+        OptionInfo {
+            name: "normal_weight_floor",
+            range: "[0, 1)",
+            meaning: "lower bound of the weight in the normal equations",
+        },
+        OptionInfo {
+            name: "normal_weight_ceiling",
+            range: ">= 1",
+            meaning: "upper bound of the weight in the normal equations (Lp)",
+        },
+        OptionInfo {
+            name: "sigma0_min_weight",
+            range: "[0, 1)",
+            meaning: "groups with p below this bound do not count in sigma0",
+        },
+        OptionInfo {
+            name: "sigma0_weighted",
+            range: "true | false",
+            meaning: "include p in the sigma0 sum",
+        },
+        OptionInfo {
+            name: "flag_below",
+            range: "[0, 1)",
+            meaning: "groups with final p below this bound are gross errors",
+        },
+        OptionInfo {
+            name: "convergence_ratio",
+            range: "> 0",
+            meaning: "converged when the largest correction is below this fraction of the length scale",
+        },
+        OptionInfo {
+            name: "function_tolerance",
+            range: "[0, 1)",
+            meaning: "also converged when a step lowers the weighted sum of squares by less (0: off)",
+        },
+        OptionInfo {
+            name: "reweighting_tolerance",
+            range: "[0, 1)",
+            meaning: "reweighting steps solved by CG to this relative residual (0: exact)",
+        },
+        OptionInfo {
+            name: "lp_norm",
+            range: "> 0",
+            meaning: "norm b of the Lp method",
+        },
+        OptionInfo {
+            name: "huber_k",
+            range: "> 0",
+            meaning: "Huber's constant k on u",
+        },
+        OptionInfo {
+            name: "tukey_c",
+            range: "> 0",
+            meaning: "Tukey's biweight constant c on u",
+        },
+        OptionInfo {
+            name: "cauchy_c",
+            range: "> 0",
+            meaning: "the Cauchy constant c on u",
+        },
+        OptionInfo {
+            name: "igg3_k0",
+            range: "> 0, < igg3_k1",
+            meaning: "IGG-III: end of the full-weight segment",
+        },
+        OptionInfo {
+            name: "igg3_k1",
+            range: "> igg3_k0",
+            meaning: "IGG-III: start of the rejection segment",
+        },
+        OptionInfo {
+            name: "l1_floor",
+            range: "> 0",
+            meaning: "L1: floor on u in the weight 1 / max(u, floor)",
+        },
+        OptionInfo {
+            name: "flag_u_above",
+            range: "> 0",
+            meaning: "Huber, Cauchy, L1: final |u| above this value is a gross error",
+        },
+        OptionInfo {
+            name: "redundancy_floor",
+            range: "(0, 1]",
+            meaning: "lower bound of a group's mean redundancy number (snooping)",
+        },
+        OptionInfo {
+            name: "testable_share",
+            range: "(0, 1]",
+            meaning: "danish_redundancy: share of its least-squares redundancy a component keeps to be tested",
+        },
+        OptionInfo {
+            name: "snooping_critical",
+            range: "> 0",
+            meaning: "snooping: critical value of the w-test",
+        },
+        OptionInfo {
+            name: "snooping_max_rounds",
+            range: "whole >= 1",
+            meaning: "snooping: most rounds (one group removed per round)",
+        },
+        OptionInfo {
+            name: "linear_solver",
+            range: "auto | dense | sparse | iterative",
+            meaning: "linear solver of the reduced system",
+        },
+        OptionInfo {
+            name: "cg_tolerance",
+            range: "[0, 1)",
+            meaning: "relative residual at which conjugate gradients stop",
+        },
+        OptionInfo {
+            name: "cg_max_iterations",
+            range: "whole >= 1",
+            meaning: "iteration limit of conjugate gradients per solve",
+        },
+        OptionInfo {
+            name: "max_damping_retries",
+            range: "whole >= 0",
+            meaning: "Levenberg-Marquardt retries of a step that raised the sum of squares",
+        },
+        OptionInfo {
+            name: "precision",
+            range: "true | false",
+            meaning: "also compute standard deviations, redundancy numbers and reliability",
+        },
+        OptionInfo {
+            name: "precision_method",
+            range: "auto | exact | approximate",
+            meaning: "how the precision is computed",
+        },
+        OptionInfo {
+            name: "precision_sample",
+            range: "whole >= 0",
+            meaning: "approximate precision: groups sampled to measure its error (0: none)",
+        },
+        OptionInfo {
+            name: "intrinsics",
+            range: "none | focal_and_distortion | all",
+            meaning: "COLMAP models: which intrinsics to estimate",
+        },
+        OptionInfo {
+            name: "datum",
+            range: "control | free",
+            meaning: "projects: the datum",
+        },
+        OptionInfo {
+            name: "sigma0_floor",
+            range: "[0, 1)",
+            meaning: "sigma0 in the standardized residuals is at least this fraction of sigma_ref",
+        },
+];
+
+impl Options {
+    /// (name, default as `--set` takes it, range, meaning) of every option, in the order of
+    /// [`Options::NAMES`].
+    pub fn table() -> Vec<(&'static str, String, &'static str, &'static str)> {
+        let defaults = serde_json::to_value(Options::default()).unwrap_or_default();
+        OPTION_TABLE
+            .iter()
+            .map(|o| {
+                let default = match &defaults[o.name] {
+                    serde_json::Value::String(s) => s.clone(),
+                    other => other.to_string(),
+                };
+                (o.name, default, o.range, o.meaning)
+            })
+            .collect()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_option_has_one_row_and_every_row_an_option() {
+        let rows: Vec<&str> = OPTION_TABLE.iter().map(|o| o.name).collect();
+        assert_eq!(rows, Options::NAMES.to_vec());
+        for row in Options::table() {
+            assert!(!row.1.is_empty() && row.1 != "null", "{}: no default", row.0);
+            let mut o = Options::default();
+            o.set(row.0, &row.1).unwrap();
+            assert!(!row.2.is_empty() && !row.3.is_empty(), "{}", row.0);
+        }
+        assert_eq!(Options::table()[0].1, "danish");
+    }
 
     #[test]
     fn every_name_can_be_set() {
