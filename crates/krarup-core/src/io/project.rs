@@ -596,6 +596,9 @@ fn read_files(path: &Path) -> Result<Project, InputError> {
         &images_path,
         &["image", "camera", "X0", "Y0", "Z0", "omega", "phi", "kappa"],
     )?;
+    let mut column_warnings = table.near_misses(&[
+        "image", "camera", "X0", "Y0", "Z0", "omega", "phi", "kappa", "fixed",
+    ]);
     let to_rad = angle_unit.to_radians();
     let mut images = Vec::new();
     let mut image_ids = HashMap::new();
@@ -698,6 +701,9 @@ fn read_files(path: &Path) -> Result<Project, InputError> {
     if let Some(cp) = &control_path {
         inputs.push(cp.clone());
         let table = Table::read(cp, &["point", "X", "Y", "Z"])?;
+        column_warnings.extend(table.near_misses(&[
+            "point", "X", "Y", "Z", "sigma_xy", "sigma_z", "check",
+        ]));
         let mut seen = HashSet::new();
         for row in table.rows() {
             let pname = row.id("point")?;
@@ -832,7 +838,7 @@ fn read_files(path: &Path) -> Result<Project, InputError> {
         sigma_ref: sigma_image,
         flying_height,
     };
-    let mut warnings = Vec::new();
+    let mut warnings = column_warnings;
     let rays = block.rays();
     for c in &block.control {
         if rays[c.point.0 as usize] == 0 {

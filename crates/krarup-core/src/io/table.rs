@@ -140,6 +140,31 @@ impl Table {
         })
     }
 
+    /// Warnings for header columns that are not in `known` but differ from one of them only
+    /// by case or spacing (`Check` for `check`): such a column is silently ignored otherwise.
+    pub fn near_misses(&self, known: &[&str]) -> Vec<String> {
+        let fold = |s: &str| -> String {
+            s.chars()
+                .filter(|c| !c.is_whitespace() && *c != '_' && *c != '-')
+                .flat_map(char::to_lowercase)
+                .collect()
+        };
+        let mut names: Vec<(&String, &usize)> = self.columns.iter().collect();
+        names.sort_by_key(|(_, &i)| i);
+        names
+            .into_iter()
+            .filter(|(name, _)| !known.contains(&name.as_str()))
+            .filter_map(|(name, _)| {
+                let meant = known.iter().find(|k| fold(k) == fold(name))?;
+                Some(format!(
+                    "{}: column '{name}' is not a column of this file and is ignored; did you \
+                     mean '{meant}'? (column names are case-sensitive)",
+                    self.path.display()
+                ))
+            })
+            .collect()
+    }
+
     /// Whether the table has the column.
     pub fn has(&self, column: &str) -> bool {
         self.columns.contains_key(column)
@@ -255,6 +280,16 @@ mod tests {
         let t = Table::read(&path, &["a", "b"]);
         std::fs::remove_file(&path).unwrap();
         t
+    }
+
+    #[test]
+    fn columns_that_differ_from_a_known_one_by_case_or_spacing_are_named() {
+        let t = table("near.csv", "a,b,Check,sigma xy,comment\n1,2,1,0.1,x\n").unwrap();
+        let w = t.near_misses(&["a", "b", "sigma_xy", "check"]);
+        assert_eq!(w.len(), 2, "{w:?}");
+        assert!(w[0].contains("column 'Check'") && w[0].contains("did you mean 'check'"));
+        assert!(w[1].contains("column 'sigma xy'") && w[1].contains("'sigma_xy'"));
+        assert!(t.near_misses(&["a", "b"]).is_empty());
     }
 
     #[test]
