@@ -603,7 +603,7 @@ fn adjust(
     py: Python<'_>,
     project: &PyProject,
     settings: Option<Vec<(String, String)>>,
-    threads: Option<usize>,
+    threads: Option<i64>,
     progress: Option<Py<PyAny>>,
 ) -> PyResult<PyResult_> {
     let mut options = project.project_options().clone();
@@ -613,7 +613,7 @@ fn adjust(
             .map_err(errors::OptionsError::new_err)?;
     }
     options.validate().map_err(errors::OptionsError::new_err)?;
-    let pool = rayon_pool(threads.unwrap_or(0))?;
+    let pool = rayon_pool(py, threads.unwrap_or(0))?;
     let mut callback_error: Option<PyErr> = None;
     let (outcome, signal_error) = errors::detached(py, || {
         until_signal(|stop| {
@@ -662,11 +662,43 @@ fn adjust(
     })
 }
 
-fn rayon_pool(threads: usize) -> PyResult<rayon::ThreadPool> {
+/// More worker threads than this many per core only cost time: starting 100,000 threads
+/// takes minutes and gains nothing.
+const THREADS_PER_CORE: usize = 4;
+
+/// The pool of `threads` workers: 0 means one per core; negative counts are refused, counts
+/// above [`THREADS_PER_CORE`] per core are lowered to that bound with a warning.
+fn rayon_pool(py: Python<'_>, threads: i64) -> PyResult<rayon::ThreadPool> {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let threads = match usize::try_from(threads) {
+        Ok(0) => 0, // rayon's default: one per core (or RAYON_NUM_THREADS)
+        Ok(t) if t > THREADS_PER_CORE * cores => {
+            let bound = THREADS_PER_CORE * cores;
+            let message = format!(
+                "threads = {t} is more than {THREADS_PER_CORE} per core ({cores} cores): using {bound}"
+            );
+            py.import("warnings")?
+                .call_method1("warn", (message, py.get_type::<pyo3::exceptions::PyUserWarning>()))?;
+            bound
+        }
+        Ok(t) => t,
+        Err(_) => {
+            return Err(errors::OptionsError::new_err(format!(
+                "threads must be a whole number >= 0 (0: one per core), got {threads}"
+            )))
+        }
+    };
     rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()
         .map_err(|e| errors::KrarupError::new_err(format!("cannot start {threads} threads: {e}")))
+}
+
+/// Every option as `krarup options` lists it: a list of (name, default, range, meaning), the
+/// default as `--set` takes it.
+#[pyfunction]
+fn option_table() -> Vec<(&'static str, String, &'static str, &'static str)> {
+    Options::table()
 }
 
 /// The compiled core of krarup.
@@ -694,6 +726,7 @@ fn _krarup(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(read_colmap, m)?)?;
     m.add_function(wrap_pyfunction!(adjust, m)?)?;
     m.add_function(wrap_pyfunction!(default_options, m)?)?;
+    m.add_function(wrap_pyfunction!(option_table, m)?)?;
     m.add_function(wrap_pyfunction!(_panic_in_core, m)?)?;
     m.add_class::<network::PyNetworkResult>()?;
     m.add_function(wrap_pyfunction!(network::adjust_linear, m)?)?;

@@ -208,6 +208,17 @@ pub fn options_from(base: &Options, settings: Option<Vec<(String, String)>>) -> 
     Ok(options)
 }
 
+/// The length the convergence rule divides by: a positive number.
+fn check_length_scale(length_scale: f64) -> PyResult<()> {
+    if length_scale.is_finite() && length_scale > 0.0 {
+        Ok(())
+    } else {
+        Err(errors::NetworkError::new_err(format!(
+            "length_scale must be a positive number, got {length_scale}"
+        )))
+    }
+}
+
 fn network_groups(
     components: &[usize],
     sigmas: &[f64],
@@ -334,6 +345,12 @@ pub fn adjust_linear(
             "rows, cols and values of the design matrix differ in length",
         ));
     }
+    check_length_scale(length_scale)?;
+    if let Some(c) = cols.iter().find(|&&c| c >= unknowns) {
+        return Err(errors::NetworkError::new_err(format!(
+            "design matrix column {c} is outside the {unknowns} unknowns"
+        )));
+    }
     if let Some(r) = rows.iter().find(|&&r| r >= observed.len()) {
         return Err(errors::NetworkError::new_err(format!(
             "design matrix row {r} is outside the {} observations",
@@ -389,6 +406,7 @@ pub fn adjust_nonlinear(
     settings: Option<Vec<(String, String)>>,
 ) -> PyResult<PyNetworkResult> {
     let options = options_from(&Options::default(), settings)?;
+    check_length_scale(length_scale)?;
     let groups = network_groups(&components, &sigmas, labels)?;
     let error = Rc::new(RefCell::new(None));
     let residuals = PyResiduals {
