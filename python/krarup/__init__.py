@@ -9,31 +9,61 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
-from pathlib import Path
-from typing import Any
+TYPE_CHECKING = False  # typing and pathlib cost start-up time: loaded where they are used
+if TYPE_CHECKING:
+    from collections.abc import Callable, Mapping
+    from pathlib import Path
+    from typing import Any
 
-from krarup._krarup import (
-    OPTION_NAMES,
-    GeometryError,
-    InputError,
-    InternalError,
-    KrarupError,
-    NetworkError,
-    NetworkResult,
-    OptionsError,
-    OutputError,
-    Project,
-    Result,
-    __version__,
-    default_options,
+    from krarup._krarup import Project, Result
+
+# The compiled core and the Python modules are loaded when a name of theirs is first used:
+# `import krarup` (and so the `krarup` command's start-up) stays cheap, and Ctrl-C while they
+# load reaches the command's own handler.
+_CORE_NAMES = (
+    "OPTION_NAMES",
+    "GeometryError",
+    "InputError",
+    "InternalError",
+    "KrarupError",
+    "NetworkError",
+    "NetworkResult",
+    "OptionsError",
+    "OutputError",
+    "Project",
+    "Result",
+    "__version__",
+    "default_options",
+    "option_table",
 )
-from krarup._krarup import adjust as _adjust
-from krarup._krarup import read_bal as _read_bal
-from krarup._krarup import read_colmap as _read_colmap
-from krarup._krarup import read_project as _read_project
-from krarup.network import adjust_network, adjust_nonlinear
-from krarup.orient import orient_absolute, orient_relative, orient_resection
+_FROM_MODULES = {
+    "adjust_network": "krarup.network",
+    "adjust_nonlinear": "krarup.network",
+    "orient_absolute": "krarup.orient",
+    "orient_relative": "krarup.orient",
+    "orient_resection": "krarup.orient",
+}
+_SUBMODULES = ("simulate", "evaluate", "network", "orient", "cli")
+
+
+def __getattr__(name: str) -> Any:
+    import importlib
+
+    if name in _CORE_NAMES:
+        value = getattr(importlib.import_module("krarup._krarup"), name)
+    elif name in _FROM_MODULES:
+        value = getattr(importlib.import_module(_FROM_MODULES[name]), name)
+    elif name in _SUBMODULES:
+        value = importlib.import_module(f"krarup.{name}")
+    else:
+        raise AttributeError(f"module 'krarup' has no attribute '{name}'")
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__) | set(_SUBMODULES))
+
 
 __all__ = [
     "OPTION_NAMES",
@@ -52,12 +82,15 @@ __all__ = [
     "adjust_network",
     "adjust_nonlinear",
     "default_options",
+    "evaluate",
+    "option_table",
     "orient_absolute",
     "orient_relative",
     "orient_resection",
     "read_bal",
     "read_colmap",
     "read_project",
+    "simulate",
 ]
 
 
@@ -79,6 +112,10 @@ def read_project(path: str | Path) -> Project:
     `.toml` file is a photogrammetric project; a folder holding `cameras.bin` or `cameras.txt`
     (such as COLMAP's `sparse/0`), or one of a COLMAP model's files, a COLMAP model; any other
     file (`.txt`, `.bz2`) a BAL problem."""
+    from pathlib import Path
+
+    from krarup._krarup import read_project as _read_project
+
     path = Path(path)
     if _is_colmap_folder(path):
         return read_colmap(path)
@@ -91,6 +128,10 @@ def read_project(path: str | Path) -> Project:
 
 def read_bal(path: str | Path) -> Project:
     """Read a BAL problem ("Bundle Adjustment in the Large"), plain text or bzip2."""
+    from pathlib import Path
+
+    from krarup._krarup import read_bal as _read_bal
+
     return _read_bal(Path(path))
 
 
@@ -98,6 +139,10 @@ def read_colmap(path: str | Path) -> Project:
     """Read a COLMAP sparse model: a folder holding cameras, images and points3D, binary
     (`.bin`, read first when all three are there) or text (`.txt`). The intrinsics are held
     fixed in the adjustment; the poses and points are adjusted."""
+    from pathlib import Path
+
+    from krarup._krarup import read_colmap as _read_colmap
+
     return _read_colmap(Path(path))
 
 
@@ -125,6 +170,9 @@ def adjust(
     Not converging is a status of the result, not an exception; bad input raises InputError,
     a block without datum or with undetermined points GeometryError.
     """
+    from krarup._krarup import Project
+    from krarup._krarup import adjust as _adjust
+
     if not isinstance(project, Project):
         project = read_project(project)
     pairs = [(k, _option_text(v)) for k, v in (settings or {}).items()]

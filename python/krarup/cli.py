@@ -1,24 +1,35 @@
-"""The `krarup` command: adjust, orient, simulate, demo, evaluate."""
+"""The `krarup` command: adjust, orient, simulate, demo, evaluate, options."""
 
 from __future__ import annotations
 
-import argparse
-import json
+# Little at import: the `krarup` command enters main() through this module, and everything
+# heavier (argparse, the compiled core, numpy, the simulator) loads inside main(), where
+# Ctrl-C is handled.
 import math
+import os
 import sys
-import tempfile
-from pathlib import Path
 
 import krarup
-from krarup import evaluate, simulate
+
+TYPE_CHECKING = False
+if TYPE_CHECKING:
+    from pathlib import Path
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, as shells report it
 METHOD_HELP = (
     "danish (default) | danish_redundancy | snooping | huber | tukey | cauchy | igg3 | l1 | "
-    "lp | least_squares (docs/method.md)"
+    "lp | least_squares"
 )
-DEMO = Path(__file__).parent / "examples" / "demo"
+SET_HELP = "set an option (repeatable); `krarup options` lists them"
+
+
+def __getattr__(name: str):
+    if name == "DEMO":  # the bundled demo block; pathlib is loaded only when it is asked for
+        from pathlib import Path
+
+        return Path(__file__).parent / "examples" / "demo"
+    raise AttributeError(f"module 'krarup.cli' has no attribute '{name}'")
 
 
 def _settings(pairs: list[str]) -> dict[str, str]:
@@ -155,6 +166,8 @@ def _run_adjust(project_path, out, method, settings, threads, quiet, export=None
 
 
 def cmd_adjust(args) -> int:
+    from pathlib import Path
+
     settings = _settings(args.set)
     if args.precision:
         settings["precision"] = "true"
@@ -171,10 +184,15 @@ def cmd_adjust(args) -> int:
 
 
 def cmd_demo(args) -> int:
+    import json
+    import tempfile
+    from pathlib import Path
+
+    demo = __getattr__("DEMO")
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="krarup-demo-"))
-    print(f"krarup demo: adjusting the bundled block {DEMO}")
-    code, result = _run_adjust(DEMO, out, args.method, {}, args.threads, args.quiet)
-    truth = json.loads((DEMO / "truth.json").read_text())
+    print(f"krarup demo: adjusting the bundled block {demo}")
+    code, result = _run_adjust(demo, out, args.method, {}, args.threads, args.quiet)
+    truth = json.loads((demo / "truth.json").read_text())
     planted = {(e["kind"], e["image"] or "", str(e["point"])) for e in truth["errors"]}
     found = {(g["kind"], g["image"] or "", g["point"]) for g in result.gross_errors}
     print(
@@ -206,6 +224,8 @@ def _orient_summary(result: krarup.NetworkResult, out: Path, limit: int = 20) ->
 
 
 def cmd_orient(args) -> int:
+    from pathlib import Path
+
     settings = _settings(args.set)
     if args.method:
         settings = {"method": args.method, **settings}
@@ -227,16 +247,49 @@ def cmd_orient(args) -> int:
     return EXIT_OK if result.status in ("converged", "not_converged") else EXIT_FAILED
 
 
+def cmd_options(args) -> int:
+    """Every option of `--set` and project.toml `[adjustment]`, as the core declares them."""
+    rows = [("option", "default", "values", "meaning")] + [
+        tuple(row) for row in krarup.option_table()
+    ]
+    widths = [max(len(r[k]) for r in rows) for k in range(3)]
+    for r in rows:
+        print(f"{r[0]:<{widths[0]}}  {r[1]:<{widths[1]}}  {r[2]:<{widths[2]}}  {r[3]}")
+    return EXIT_OK
+
+
+def _threads(text: str) -> int:
+    """--threads: a whole number >= 0 (0: one per core; the core caps large counts)."""
+    import argparse
+
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a whole number") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 (one per core) or more, got {value}")
+    return value
+
+
+def _lazy(module: str, function: str):
+    """A command that lives in `module`, imported only when that command runs."""
+
+    def run(args) -> int:
+        import importlib
+
+        return getattr(importlib.import_module(module), function)(args)
+
+    return run
+
+
 def _add_orient(sub) -> None:
     p = sub.add_parser("orient", help="absolute, relative or resection orientation")
     kinds = p.add_subparsers(dest="orientation", required=True)
 
     def common(q):
         q.add_argument("--out", required=True, help="results folder")
-        q.add_argument("--method", help="danish | least_squares | lp")
-        q.add_argument(
-            "--set", action="append", default=[], metavar="NAME=VALUE", help="set an option"
-        )
+        q.add_argument("--method", help=METHOD_HELP)
+        q.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help=SET_HELP)
         q.set_defaults(func=cmd_orient)
 
     q = kinds.add_parser("absolute", help="7-parameter similarity from model to ground")
@@ -248,17 +301,36 @@ def _add_orient(sub) -> None:
     common(q)
     q = kinds.add_parser("relative", help="dependent relative orientation of two images")
     q.add_argument("project", help="a folder holding project.toml, or the file")
-    q.add_argument("--images", nargs=2, required=True, metavar=("A", "B"))
+    q.add_argument(
+        "--images",
+        nargs=2,
+        required=True,
+        metavar=("A", "B"),
+        help="the two images (labels of images.csv): A is held fixed, B is oriented to it",
+    )
     common(q)
     q = kinds.add_parser("resection", help="one image's exterior orientation from control")
     q.add_argument("project", help="a folder holding project.toml, or the file")
-    q.add_argument("--image", required=True)
+    q.add_argument("--image", required=True, help="the image to orient (its label in images.csv)")
     common(q)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser():
+    import argparse
+
+    from krarup._arguments import evaluate_arguments, simulate_arguments
+
+    class Version(argparse.Action):
+        """--version, loading the core (which knows it) only when asked."""
+
+        def __call__(self, parser, namespace, values, option_string=None):
+            print(krarup.__version__)
+            parser.exit()
+
     parser = argparse.ArgumentParser(prog="krarup", description=__doc__)
-    parser.add_argument("--version", action="version", version=krarup.__version__)
+    parser.add_argument(
+        "--version", action=Version, nargs=0, help="show the version number and exit"
+    )
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("adjust", help="adjust a project and write the results folder")
@@ -269,14 +341,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", required=True, help="results folder")
     p.add_argument("--method", help=METHOD_HELP)
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help=SET_HELP)
     p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="NAME=VALUE",
-        help="set an option (repeatable); see docs/method.md",
+        "--threads",
+        type=_threads,
+        help="worker threads (default and 0: one per core; at most 4 per core)",
     )
-    p.add_argument("--threads", type=int, help="worker threads (default: all cores)")
     p.add_argument("--quiet", action="store_true", help="no per-iteration lines")
     p.add_argument(
         "--precision",
@@ -292,13 +362,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_adjust)
 
     p = sub.add_parser("simulate", help="write a synthetic aerial block with planted errors")
-    simulate.add_arguments(p)
-    p.set_defaults(func=simulate.run_from_args)
+    simulate_arguments(p)
+    p.set_defaults(func=_lazy("krarup.simulate", "run_from_args"))
 
     p = sub.add_parser("demo", help="adjust the bundled example block and report")
     p.add_argument("--out", help="results folder (default: a new temporary folder)")
     p.add_argument("--method", help=METHOD_HELP)
-    p.add_argument("--threads", type=int)
+    p.add_argument("--threads", type=_threads, help="worker threads (as for adjust)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_demo)
     _add_orient(sub)
@@ -306,35 +376,129 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "evaluate", help="compare the methods on simulated blocks (Monte-Carlo; docs/evaluation.md)"
     )
-    evaluate.add_arguments(p)
-    p.set_defaults(func=evaluate.run_from_args)
+    evaluate_arguments(p)
+    p.set_defaults(func=_lazy("krarup.evaluate", "run_from_args"))
+
+    p = sub.add_parser(
+        "options", help="list every option of --set and project.toml: default, values, meaning"
+    )
+    p.set_defaults(func=cmd_options)
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def _error(text: str) -> None:
+    """A line on standard error, if there is one: without it the exit code still tells."""
+    stream = sys.stderr
+    if stream is None:
+        return
     try:
+        stream.write(text + "\n")
+        stream.flush()
+    except (OSError, ValueError):
+        pass
+
+
+class _Stdout:
+    """Standard output for one command. When the reader has gone (`| head`) the rest of the
+    output is dropped; when a write fails otherwise (a full disk) that is remembered. Neither
+    stops the run, so the exit code is the run's own (a failed write turns 0 into 1)."""
+
+    def __init__(self, stream) -> None:
+        self._stream = stream
+        self._dropped = False
+        self.error: OSError | None = None
+
+    def write(self, text: str) -> int:
+        if not self._dropped:
+            try:
+                return self._stream.write(text)
+            except OSError as e:
+                self._failed(e)
+        return len(text)
+
+    def flush(self) -> None:
+        if not self._dropped:
+            try:
+                self._stream.flush()
+            except OSError as e:
+                self._failed(e)
+
+    def _failed(self, e: OSError) -> None:
+        self._dropped = True
+        if not isinstance(e, BrokenPipeError) and self.error is None:
+            self.error = e
+        # The interpreter flushes stdout once more at exit: let that go to /dev/null.
+        try:
+            null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(null, self._stream.fileno())
+            os.close(null)
+        except (OSError, ValueError, AttributeError):
+            pass
+
+    def __getattr__(self, name: str):
+        return getattr(self._stream, name)
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    _error(f"krarup: warning: {message}")
+
+
+def _run(argv: list[str] | None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
         return args.func(args)
+    except KeyboardInterrupt:  # the core stops after the iteration it is in
+        _error("krarup: interrupted")
+        return EXIT_INTERRUPTED
     except (
         krarup.InputError,
         krarup.GeometryError,
         krarup.OptionsError,
         krarup.NetworkError,
     ) as e:
-        print(f"krarup: error: {e}", file=sys.stderr)
+        _error(f"krarup: error: {e}")
         return EXIT_BAD_INPUT
     except krarup.OutputError as e:
-        print(f"krarup: error: {e}", file=sys.stderr)
+        _error(f"krarup: error: {e}")
         return EXIT_FAILED
     except krarup.InternalError as e:
-        print(f"krarup: {e}", file=sys.stderr)
+        _error(f"krarup: {e}")
         return EXIT_FAILED
-    except KeyboardInterrupt:  # the core stops after the iteration it is in
-        print("krarup: interrupted", file=sys.stderr)
+    except OSError as e:  # reading an input: no permission, a name too long, ...
+        where = f"{e.filename}: " if e.filename else ""
+        _error(f"krarup: error: {where}{e.strerror or e}")
+        return EXIT_BAD_INPUT
+
+
+def main(argv: list[str] | None = None) -> int:
+    import warnings
+
+    real_stdout = sys.stdout
+    out = _Stdout(real_stdout) if real_stdout is not None else None
+    if out is not None:
+        sys.stdout = out
+    shown = warnings.showwarning
+    warnings.showwarning = _show_warning
+    try:
+        try:
+            code = _run(argv)
+        except SystemExit as e:  # argparse: --help, --version, bad arguments
+            code = e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
+            if isinstance(e.code, str):
+                _error(e.code)
+        if out is not None:
+            out.flush()
+            if out.error is not None:
+                _error(f"krarup: error: cannot write to standard output: {out.error.strerror}")
+                code = EXIT_FAILED if code == EXIT_OK else code
+        return code
+    except KeyboardInterrupt:  # Ctrl-C while loading or parsing
+        _error("krarup: interrupted")
         return EXIT_INTERRUPTED
-    except BrokenPipeError:  # `krarup ... | head`: the reader left; the results are written
-        sys.stderr.close()
-        return EXIT_OK
+    finally:
+        warnings.showwarning = shown
+        if out is not None:
+            sys.stdout = real_stdout
 
 
 if __name__ == "__main__":

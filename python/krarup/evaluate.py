@@ -39,29 +39,8 @@ import time
 from pathlib import Path
 
 import krarup
+from krarup._arguments import DEFAULT_GEOMETRIES, GEOMETRIES, METHODS, evaluate_arguments
 from krarup.simulate import simulate
-
-METHODS = (
-    "danish",
-    "danish_redundancy",
-    "snooping",
-    "huber",
-    "tukey",
-    "cauchy",
-    "igg3",
-    "l1",
-    "lp",
-    "least_squares",
-)
-
-#: block geometries: simulate() options over its defaults (3 strips x 8 images)
-GEOMETRIES = {
-    "standard": {},
-    "high_overlap": {"forward_overlap": 0.8, "side_overlap": 0.6},
-    "sparse_control": {"control_spacing": 6.0, "height_control_spacing": 8.0},
-    "small": {"strips": 2, "images_per_strip": 4},
-}
-DEFAULT_GEOMETRIES = ("standard", "high_overlap", "sparse_control")
 
 SIZE_BINS = (3.0, 5.0, 10.0, 20.0, 50.0, 100.0)
 COLUMNS = (
@@ -178,6 +157,14 @@ def evaluate(
     summary.csv. ``geometries`` are names of ``GEOMETRIES`` or a dict name -> options;
     ``simulate_options`` apply to every block."""
     outdir = Path(outdir)
+    if seeds < 1:
+        raise ValueError(f"seeds must be at least 1, got {seeds}: no block would be adjusted")
+    if not (math.isfinite(error_max) and 0 < error_min <= error_max):
+        raise ValueError(
+            f"need 0 < error_min <= error_max, both finite; got {error_min}, {error_max}"
+        )
+    if outdir.exists() and not outdir.is_dir():
+        raise ValueError(f"the output {outdir} exists and is not a folder")
     outdir.mkdir(parents=True, exist_ok=True)
     if not isinstance(geometries, dict):
         unknown = [g for g in geometries if g not in GEOMETRIES]
@@ -360,27 +347,7 @@ def plot_recall(rows, outdir: Path) -> list[Path]:
 # command line
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", required=True, help="folder for summary.csv, summary.md, ...")
-    parser.add_argument("--seeds", type=int, default=20, help="blocks per geometry (20)")
-    parser.add_argument("--first-seed", type=int, default=1, help="first seed (1)")
-    parser.add_argument(
-        "--methods",
-        default=",".join(METHODS),
-        help="comma-separated methods (all); name+option=value runs a method with an option "
-        "changed, e.g. danish_redundancy+sigma0_weighted=false",
-    )
-    parser.add_argument(
-        "--geometries",
-        default=",".join(DEFAULT_GEOMETRIES),
-        help=f"comma-separated, of {', '.join(GEOMETRIES)} ({','.join(DEFAULT_GEOMETRIES)})",
-    )
-    parser.add_argument(
-        "--error-rate", type=float, default=0.02, help="share of image observations (0.02)"
-    )
-    parser.add_argument("--error-min", type=float, default=3.0, help="sigmas (3)")
-    parser.add_argument("--error-max", type=float, default=100.0, help="sigmas (100)")
-    parser.add_argument("--no-plot", action="store_true", help="write no plots")
+add_arguments = evaluate_arguments
 
 
 def run_from_args(args: argparse.Namespace) -> int:

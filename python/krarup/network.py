@@ -94,6 +94,25 @@ def _group_sigmas(sigmas: Any, sizes: list[int], of: list[int]) -> list[float]:
     )
 
 
+def _index(item: Any) -> int:
+    """An unknown's index: a whole number, never a truncated fraction."""
+    try:
+        value = float(item)
+    except (TypeError, ValueError):
+        raise NetworkError(f"fixed holds {item!r}: not an index or a name") from None
+    if isinstance(item, bool) or not value.is_integer():
+        raise NetworkError(f"fixed index {item!r} is not a whole number")
+    return int(value)
+
+
+def _fixed_count(fixed: Any) -> int:
+    """How many unknowns `fixed` can hold at most, without building its mask."""
+    if fixed is None:
+        return 0
+    arr = np.asarray(fixed)
+    return int(arr.sum()) if arr.dtype == bool else arr.size
+
+
 def _fixed(fixed: Any, u: int, names: list[str]) -> list[bool]:
     if fixed is None:
         return [False] * u
@@ -109,7 +128,7 @@ def _fixed(fixed: Any, u: int, names: list[str]) -> list[bool]:
                 raise NetworkError(f"fixed names an unknown '{item}' that is not in names")
             mask[names.index(item)] = True
         else:
-            k = int(item)
+            k = _index(item)
             if not 0 <= k < u:
                 raise NetworkError(f"fixed index {k} is outside the {u} unknowns")
             mask[k] = True
@@ -157,6 +176,20 @@ def adjust_network(
     observed = np.asarray(observed, dtype=float).ravel()
     n = observed.size
     r, c, v, cols = _triplets(design, n)
+    dense = not (hasattr(design, "tocoo") or isinstance(design, tuple))
+    if unknowns is not None and (unknowns < 0 or unknowns != int(unknowns)):
+        raise NetworkError(f"unknowns must be a whole number >= 0, got {unknowns!r}")
+    if unknowns is None and not dense and len(c):
+        # The unknowns are numbered by the largest column: a stray index such as 1e8 would
+        # make that many unknowns (and allocate for them) although no observation has them.
+        used = np.unique(c).size
+        declared = max(len(names) if names is not None else 0, np.size(x0) if x0 is not None else 0)
+        if declared < cols and cols - used > _fixed_count(fixed):
+            raise NetworkError(
+                f"the design matrix has column {cols - 1}, which makes {cols} unknowns, but "
+                f"only {used} columns have entries: the others cannot be determined (number "
+                "the unknowns from 0, or give `unknowns` and fix the unused ones)"
+            )
     u = unknowns or max(
         cols,
         len(names) if names is not None else 0,

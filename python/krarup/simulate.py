@@ -40,6 +40,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import operator
 import os
 import shutil
 import sys
@@ -47,6 +48,8 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from krarup._arguments import SIMULATE_FLAGS, simulate_arguments
 
 GON = math.pi / 200.0
 
@@ -194,6 +197,12 @@ def _options(options):
     if unknown:
         raise TypeError(f"unknown simulate option(s) {unknown}; valid: {sorted(DEFAULTS)}")
     opt = {**DEFAULTS, **options}
+    for name in ("pixel_size", "flying_height", "principal_distance", "format_size"):
+        if not (math.isfinite(opt[name]) and opt[name] > 0):
+            raise ValueError(f"{name} must be a finite number > 0, got {opt[name]}")
+    for name in ("error_min", "error_max", "noise_scale"):
+        if not math.isfinite(opt[name]):
+            raise ValueError(f"{name} must be finite, got {opt[name]}")
     if opt["image_unit"] not in ("mm", "px"):
         raise ValueError(f"image_unit must be 'mm' or 'px', not {opt['image_unit']!r}")
     if opt["control_error_kind"] not in ("random", "xy", "z"):
@@ -215,8 +224,11 @@ def _options(options):
     unit = 1.0 if opt["image_unit"] == "mm" else 1.0 / opt["pixel_size"]
     if opt["sigma_image"] is None:
         opt["sigma_image"] = 0.005 * unit
-    if opt["sigma_image"] <= 0:
-        raise ValueError("sigma_image must be positive (use noise=False for no noise)")
+    if not (math.isfinite(opt["sigma_image"]) and opt["sigma_image"] > 0):
+        raise ValueError(
+            f"sigma_image must be a finite number > 0, got {opt['sigma_image']} "
+            "(use noise=False for no noise)"
+        )
     if not opt["noise"]:
         opt["noise_scale"] = 0.0
     opt["distortion"] = dict(opt["distortion"] or {})
@@ -568,6 +580,8 @@ def simulate(outdir, *, seed, **options):
     Returns the truth dict that is also written to ``truth.json``.
     """
     opt, unit = _options(options)
+    if not hasattr(seed, "__index__") or operator.index(seed) < 0:
+        raise ValueError(f"seed must be a whole number >= 0, got {seed!r}")
     outdir = Path(outdir)
     if outdir.exists() and (
         not outdir.is_dir() or (any(outdir.iterdir()) and not opt["overwrite"])
@@ -783,47 +797,8 @@ def simulate(outdir, *, seed, **options):
 # command line
 
 
-_FLAGS = [
-    ("--strips", int, "number of strips (3)"),
-    ("--images-per-strip", int, "images per strip (8)"),
-    ("--points-per-position", int, "object points per standard position (2)"),
-    ("--check-points", int, "interior check points (4)"),
-    ("--image-errors", int, "gross errors on points with >= 3 rays (10)"),
-    ("--two-ray-errors", int, "additional gross errors on two-ray points (1)"),
-    ("--control-errors", int, "gross errors in control (1)"),
-    ("--error-min", float, "smallest planted error, in sigmas (20)"),
-    ("--error-max", float, "largest planted error, in sigmas (60)"),
-    ("--sigma-image", float, "image sigma in the image unit (0.005 mm)"),
-    ("--pixel-size", float, "pixel size in mm for --image-unit px (0.012)"),
-    ("--flying-height", float, "flying height above mean terrain, m (1500)"),
-]
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add the simulator's arguments to ``parser`` (for ``krarup simulate``)."""
-    parser.add_argument("outdir", help="project folder to write (must be empty or new)")
-    parser.add_argument("--seed", type=int, required=True, help="random seed (required)")
-    for flag, kind, text in _FLAGS:
-        parser.add_argument(flag, type=kind, default=None, help=text)
-    parser.add_argument("--image-unit", choices=["mm", "px"], default=None, help="image unit (mm)")
-    parser.add_argument(
-        "--no-noise", action="store_true", help="noise-free observations and control"
-    )
-    parser.add_argument(
-        "--exact-approximations",
-        action="store_true",
-        help="approximate = true orientations",
-    )
-    parser.add_argument(
-        "--write-points",
-        action="store_true",
-        help="also write points.csv (truth +- 1 m)",
-    )
-    parser.add_argument(
-        "--overwrite",
-        action="store_true",
-        help="replace the simulator files in a non-empty folder",
-    )
+_FLAGS = SIMULATE_FLAGS
+add_arguments = simulate_arguments
 
 
 def run_from_args(args: argparse.Namespace) -> int:
@@ -841,7 +816,9 @@ def run_from_args(args: argparse.Namespace) -> int:
     try:
         truth = simulate(args.outdir, seed=args.seed, **options)
     except (FileExistsError, ValueError) as exc:
-        print(f"krarup simulate: error: {exc}", file=sys.stderr)
+        # the library's keyword is the command's flag
+        text = str(exc).replace("use overwrite=True", "use --overwrite")
+        print(f"krarup simulate: error: {text}", file=sys.stderr)
         return 2
     k = truth["counts"]
     print(
