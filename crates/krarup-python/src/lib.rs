@@ -677,8 +677,10 @@ fn rayon_pool(py: Python<'_>, threads: i64) -> PyResult<rayon::ThreadPool> {
             let message = format!(
                 "threads = {t} is more than {THREADS_PER_CORE} per core ({cores} cores): using {bound}"
             );
-            py.import("warnings")?
-                .call_method1("warn", (message, py.get_type::<pyo3::exceptions::PyUserWarning>()))?;
+            py.import("warnings")?.call_method1(
+                "warn",
+                (message, py.get_type::<pyo3::exceptions::PyUserWarning>()),
+            )?;
             bound
         }
         Ok(t) => t,

@@ -701,9 +701,8 @@ fn read_files(path: &Path) -> Result<Project, InputError> {
     if let Some(cp) = &control_path {
         inputs.push(cp.clone());
         let table = Table::read(cp, &["point", "X", "Y", "Z"])?;
-        column_warnings.extend(table.near_misses(&[
-            "point", "X", "Y", "Z", "sigma_xy", "sigma_z", "check",
-        ]));
+        column_warnings
+            .extend(table.near_misses(&["point", "X", "Y", "Z", "sigma_xy", "sigma_z", "check"]));
         let mut seen = HashSet::new();
         for row in table.rows() {
             let pname = row.id("point")?;

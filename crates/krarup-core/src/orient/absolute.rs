@@ -224,9 +224,8 @@ fn mirrored(s: &Mat3, ssm: f64, ssg: f64, n: f64) -> Option<String> {
     // Singular values of s: the best trace of Q^T s is s1 + s2 + s3 over all orthogonal Q,
     // s1 + s2 - s3 over rotations; with the optimal scale the sum of squares is
     // ssg - trace^2 / ssm.
-    let sts: Mat3 = std::array::from_fn(|i| {
-        std::array::from_fn(|j| (0..3).map(|k| s[k][i] * s[k][j]).sum())
-    });
+    let sts: Mat3 =
+        std::array::from_fn(|i| std::array::from_fn(|j| (0..3).map(|k| s[k][i] * s[k][j]).sum()));
     let (ev, _) = symmetric_eigen(sts);
     let sv: [f64; 3] = std::array::from_fn(|k| ev[k].max(0.0).sqrt());
     let (small, rest) = (sv[0], sv[1] + sv[2]);
@@ -377,8 +376,7 @@ mod tests {
             .map(|g| {
                 let d: [f64; 3] = std::array::from_fn(|k| (g[k] - [40.0, 50.0, 20.0][k]) / 2.0);
                 // model = R^T (ground - shift) / scale, with X reversed for the mirror
-                let mut m: [f64; 3] =
-                    std::array::from_fn(|i| (0..3).map(|k| r[k][i] * d[k]).sum());
+                let mut m: [f64; 3] = std::array::from_fn(|i| (0..3).map(|k| r[k][i] * d[k]).sum());
                 if mirror {
                     m[0] = -m[0];
                 }
@@ -409,7 +407,9 @@ mod tests {
         }
         let result = closed_form_similarity(&p);
         assert!(
-            result.as_ref().map_or_else(|e| !e.contains("mirrored"), |_| true),
+            result
+                .as_ref()
+                .map_or_else(|e| !e.contains("mirrored"), |_| true),
             "{result:?}"
         );
     }

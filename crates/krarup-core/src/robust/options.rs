@@ -707,7 +707,7 @@ pub struct OptionInfo {
 pub const OPTION_TABLE: [OptionInfo; 48] = [
         OptionInfo {
             name: "method",
-            range: "danish | least_squares | lp | danish_redundancy | snooping | huber | tukey | cauchy | igg3 | l1",
+            range: "one of the 10 of --method (danish, lp, huber, ...)",
             meaning: "the reweighting method",
         },
         OptionInfo {
@@ -974,7 +974,11 @@ mod tests {
         let rows: Vec<&str> = OPTION_TABLE.iter().map(|o| o.name).collect();
         assert_eq!(rows, Options::NAMES.to_vec());
         for row in Options::table() {
-            assert!(!row.1.is_empty() && row.1 != "null", "{}: no default", row.0);
+            assert!(
+                !row.1.is_empty() && row.1 != "null",
+                "{}: no default",
+                row.0
+            );
             let mut o = Options::default();
             o.set(row.0, &row.1).unwrap();
             assert!(!row.2.is_empty() && !row.3.is_empty(), "{}", row.0);
