@@ -322,6 +322,10 @@ def test_fractional_fixed_indices_are_refused():
     with pytest.raises(krarup.NetworkError, match="not a whole number"):
         krarup.adjust_network(a, obs, 0.01, fixed=np.array([1.5]))
     assert krarup.adjust_network(a, obs, 0.01, fixed=[1.0]).fixed.tolist() == [False, True]
+    rows, cols = np.nonzero(a)
+    triplet = (rows, cols + 0.5 * (cols == 1), a[rows, cols])
+    with pytest.raises(krarup.NetworkError, match="column index 1.5: not whole"):
+        krarup.adjust_network(triplet, obs, 0.01)
 
 
 @pytest.mark.parametrize("scale", [0.0, -1.0, math.nan, math.inf])

@@ -44,6 +44,10 @@ def _triplets(
             raise NetworkError("the triplet (rows, cols, values) has arrays of different lengths")
         if len(r) and (r.min() < 0 or c.min() < 0):
             raise NetworkError("the triplet has negative indices")
+        for what, idx in (("row", r), ("column", c)):
+            bad = np.flatnonzero(np.asarray(idx, dtype=float) % 1 != 0)
+            if bad.size:  # astype(int64) would truncate it
+                raise NetworkError(f"the triplet has {what} index {float(idx[bad[0]])}: not whole")
         cols = int(c.max()) + 1 if len(c) else 0
         return r.astype(np.int64), c.astype(np.int64), v.astype(float), cols
     a = np.asarray(matrix, dtype=float)
@@ -101,7 +105,7 @@ def _index(item: Any) -> int:
     except (TypeError, ValueError):
         raise NetworkError(f"fixed holds {item!r}: not an index or a name") from None
     if isinstance(item, bool) or not value.is_integer():
-        raise NetworkError(f"fixed index {item!r} is not a whole number")
+        raise NetworkError(f"fixed index {item} is not a whole number")
     return int(value)
 
 
