@@ -480,9 +480,11 @@ def main(argv: list[str] | None = None) -> int:
     shown = warnings.showwarning
     warnings.showwarning = _show_warning
     try:
+        exiting = False
         try:
             code = _run(argv)
-        except SystemExit as e:  # argparse: --help, --version, bad arguments
+        except SystemExit as e:  # argparse: --help, --version, bad arguments; raised on below
+            exiting = True
             code = e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
             if isinstance(e.code, str):
                 _error(e.code)
@@ -491,6 +493,8 @@ def main(argv: list[str] | None = None) -> int:
             if out.error is not None:
                 _error(f"krarup: error: cannot write to standard output: {out.error.strerror}")
                 code = EXIT_FAILED if code == EXIT_OK else code
+        if exiting:
+            raise SystemExit(code)
         return code
     except KeyboardInterrupt:  # Ctrl-C while loading or parsing
         _error("krarup: interrupted")
