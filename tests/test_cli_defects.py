@@ -165,6 +165,21 @@ def test_a_folder_without_read_permission_is_a_message(tmp_path):
     assert_message(done, 2, "krarup: error: ", str(folder))
 
 
+def test_an_unreadable_input_is_a_message_also_as_root(tmp_path, monkeypatch, capsys):
+    import pathlib
+
+    from krarup import cli
+
+    def denied(self, *args, **kwargs):
+        raise PermissionError(13, "Permission denied", str(self))
+
+    monkeypatch.setattr(pathlib.Path, "is_dir", denied)
+    locked = tmp_path / "locked"
+    assert cli.main(["adjust", str(locked), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert f"krarup: error: {locked}: Permission denied" in err and "Traceback" not in err
+
+
 @pytest.mark.parametrize(
     "args, flag",
     [
