@@ -428,3 +428,22 @@ def test_version_and_adjust_do_not_load_the_simulator(tmp_path):
     assert done.stdout.strip().splitlines()[-1] == "[]", done.stdout + done.stderr
     done = run("--version")
     assert done.returncode == 0 and done.stdout.strip() == krarup.__version__
+
+
+def test_demo_copy_writes_the_bundled_block_as_a_project_of_ones_own(tmp_path, capsys):
+    from krarup import cli
+
+    target = tmp_path / "demo"
+    assert cli.main(["demo", "--copy", str(target)]) == 0
+    bundled = cli.DEMO
+    names = sorted(f.name for f in bundled.iterdir())
+    assert sorted(f.name for f in target.iterdir()) == names
+    assert all(not (target / n).is_symlink() for n in names)
+    for n in names:
+        assert (target / n).read_bytes() == (bundled / n).read_bytes()
+    assert krarup.read_project(target).counts["images"] == 24
+    # an existing folder is refused, and nothing in it changes
+    (target / "note.txt").write_text("mine")
+    assert cli.main(["demo", "--copy", str(target)]) == 2
+    assert "already exists" in capsys.readouterr().err
+    assert (target / "note.txt").read_text() == "mine"

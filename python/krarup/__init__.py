@@ -1,7 +1,7 @@
 """krarup: bundle adjustment with automatic gross error detection by the Danish method.
 
 >>> import krarup
->>> project = krarup.read_project("examples/demo")
+>>> project = krarup.read_project("demo")  # made by `krarup demo --copy demo`
 >>> result = krarup.adjust(project)            # method from project.toml, default danish
 >>> result.status, result.sigma0, len(result.gross_errors)
 >>> result.write("results")

@@ -189,6 +189,8 @@ def cmd_demo(args) -> int:
     from pathlib import Path
 
     demo = __getattr__("DEMO")
+    if args.copy is not None:
+        return _copy_demo(demo, Path(args.copy))
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="krarup-demo-"))
     print(f"krarup demo: adjusting the bundled block {demo}")
     code, result = _run_adjust(demo, out, args.method, {}, args.threads, args.quiet)
@@ -202,6 +204,24 @@ def cmd_demo(args) -> int:
     for kind, image, point in sorted(planted - found):
         print(f"  not flagged: {kind} image {image or '-'} point {point}")
     return code
+
+
+def _copy_demo(demo: Path, target: Path) -> int:
+    """Write the bundled block as a project folder of the user's own (a real copy: a link
+    into the installed package would break when moved)."""
+    import shutil
+
+    if str(target) == "" or target.exists():
+        raise krarup.OptionsError(
+            f"--copy: '{target}' already exists; give a new folder"
+            if str(target)
+            else "--copy: the folder name is empty"
+        )
+    if not target.parent.is_dir():
+        raise krarup.OptionsError(f"--copy: the parent folder of '{target}' does not exist")
+    shutil.copytree(demo, target)
+    print(f"the demo block is in {target}: krarup adjust {target} --out RESULTS adjusts it")
+    return EXIT_OK
 
 
 def _orient_summary(result: krarup.NetworkResult, out: Path, limit: int = 20) -> None:
@@ -370,6 +390,12 @@ def build_parser():
     p.add_argument("--method", help=METHOD_HELP)
     p.add_argument("--threads", type=_threads, help="worker threads (as for adjust)")
     p.add_argument("--quiet", action="store_true")
+    p.add_argument(
+        "--copy",
+        metavar="DIR",
+        help="only copy the bundled block into the new folder DIR (a project to look at, edit "
+        "and adjust), adjusting nothing",
+    )
     p.set_defaults(func=cmd_demo)
     _add_orient(sub)
 
