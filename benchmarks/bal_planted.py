@@ -10,7 +10,7 @@ are as poor as the real file's:
 - starting values: the real file's cameras and points.
 
 It then runs `krarup.adjust(method="danish")` with each `ls_iterations` of `--ls-iterations`
-(100 is the BAL default: least squares to convergence; 3 is SPEC.md's) and prints, per run,
+(100 is the BAL default: least squares to convergence; 3 is the method's) and prints, per run,
 the planted errors found, missed and the good observations flagged, the time, and the
 iterations; and the same for least squares with the flags of its `u` above the soft bound.
 

@@ -122,7 +122,7 @@ def small_block(folder: Path, seed: int = 3, **options) -> dict:
 
 
 def soft_weight(u: np.ndarray) -> np.ndarray:
-    """SPEC.md section 2, soft phase, as published (k = 0.6, a = 6, polynomial above 6)."""
+    """The soft weight function as published (k = 0.6, a = 6, polynomial above 6; method.md)."""
     u = np.asarray(u, dtype=float)
     with np.errstate(divide="ignore", over="ignore"):
         return np.where(

@@ -152,7 +152,7 @@ def test_danish_method_flags_the_outliers(tmp_path):
 
 
 def test_danish_schedule_starts_after_specs_three_least_squares_iterations(tmp_path):
-    """BAL keeps SPEC.md's ls_iterations = 3 for the Danish schedule (plain least squares runs
+    """BAL keeps the method's ls_iterations = 3 for the Danish schedule (plain least squares runs
     to convergence): the reweighting steps go on converging the estimate, so the same planted
     errors are found as from a least-squares phase run to its end, and the kept observations
     carry the noise alone."""

@@ -1,5 +1,5 @@
 """Options, the iteration trace and its phase rules, the Lp method, and an independent
-recomputation of sigma0, r, u, p and the resolved flags from the outputs (SPEC.md 2-8)."""
+recomputation of sigma0, r, u, p and the resolved flags from the outputs (docs/method.md)."""
 
 from __future__ import annotations
 
@@ -180,7 +180,7 @@ def _tolerance(result):
 
 
 def check_trace(result):
-    """SPEC.md section 5: phases in order, iterations from 1 within each phase, the limits,
+    """docs/method.md, "Phases": phases in order, iterations from 1 within each phase, the limits,
     and the rule of the third drastic iteration. Returns the number of drastic iterations."""
     opts = result.options
     tr = result.trace
@@ -291,7 +291,7 @@ def test_least_squares_trace(standard_block):
 
 
 # ---------------------------------------------------------------------------
-# SPEC.md sections 4 and 7, recomputed from the outputs
+# docs/method.md, "sigma0 and the redundancy", recomputed from the outputs
 
 
 def sigma_ref(folder):
@@ -368,7 +368,7 @@ def recompute(folder, result):
     assert result.sigma0 == pytest.approx(sigma0, rel=1e-9)
     if method == "least_squares":
         assert result.sigma0 == pytest.approx(sigma_last, rel=1e-9)
-    # resolved (SPEC.md section 6) with the final weights
+    # resolved (docs/method.md, "Convergence and resolved points") with the final weights
     ok = result.p >= opts["sigma0_min_weight"]
     names = list(result.points["point"])
     img = dict.fromkeys(names, 0)

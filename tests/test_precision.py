@@ -137,7 +137,7 @@ def test_results_folder_gets_standard_deviations_and_reliability(standard_block,
     assert {"sX", "sY", "sZ"} <= set(points[0])
     summary = json.loads((out / "summary.json").read_text())
     assert summary["precision"]["computed"] is True
-    # Without the option the files keep exactly FORMAT.md's columns.
+    # Without the option the files keep exactly docs/format.md's columns.
     plain = tmp_path / "plain"
     assert main(["adjust", str(standard_block), "--out", str(plain), "--quiet"]) == 0
     with open(plain / "points.csv") as f:

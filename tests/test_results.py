@@ -1,4 +1,4 @@
-"""The results folder (FORMAT.md): summary.json and the CSV tables, and safe writing."""
+"""The results folder (docs/results.md): summary.json and the CSV tables, and safe writing."""
 
 from __future__ import annotations
 

@@ -314,7 +314,7 @@ def _add_orient(sub) -> None:
 
     q = kinds.add_parser("absolute", help="7-parameter similarity from model to ground")
     q.add_argument("--model", required=True, help="MODEL.csv: point,X,Y,Z")
-    q.add_argument("--control", required=True, help="control.csv (FORMAT.md)")
+    q.add_argument("--control", required=True, help="control.csv (docs/format.md)")
     q.add_argument("--sigma-xy", type=float, help="sigma of X, Y where control.csv has none")
     q.add_argument("--sigma-z", type=float, help="sigma of Z where control.csv has none")
     q.add_argument("--angle-unit", default="gon", help="gon | deg | rad (output)")

@@ -24,7 +24,7 @@ def orient_absolute(
     method: str | None = None,
     settings: Mapping[str, Any] | None = None,
 ) -> NetworkResult:
-    """Absolute orientation of MODEL.csv (`point,X,Y,Z`) to control.csv (FORMAT.md); the
+    """Absolute orientation of MODEL.csv (`point,X,Y,Z`) to control.csv (docs/format.md); the
     sigmas serve for a control.csv without `sigma_xy` / `sigma_z` columns."""
     return _orient_absolute(
         Path(model),

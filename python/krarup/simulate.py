@@ -1,7 +1,7 @@
 """Synthetic aerial blocks with planted gross errors.
 
 ``simulate(outdir, seed=...)`` writes a complete project folder in the project
-format (``shared/FORMAT.md``): ``project.toml``, ``images.csv``,
+format (docs/format.md): ``project.toml``, ``images.csv``,
 ``observations.csv``, ``control.csv`` (and ``points.csv`` on request), plus the
 error-free truth (``truth.json``, ``truth_images.csv``, ``truth_points.csv``)
 that an evaluation compares the adjustment with.
@@ -125,7 +125,7 @@ SIM_FILES = (
 
 
 def rotation_matrix(omega, phi, kappa):
-    """R = R_omega R_phi R_kappa (FORMAT.md), angles in radians, broadcast.
+    """R = R_omega R_phi R_kappa (docs/format.md), angles in radians, broadcast.
 
     Returns an array of shape ``broadcast_shape + (3, 3)``.
     """
@@ -169,12 +169,12 @@ def image_space(eo, xyz, angle_unit="gon"):
     scale = {"gon": GON, "deg": math.pi / 180.0, "rad": 1.0}[angle_unit]
     rot = rotation_matrix(eo[..., 3] * scale, eo[..., 4] * scale, eo[..., 5] * scale)
     d = np.asarray(xyz, dtype=float) - eo[..., :3]
-    # (R^T d)_j = sum_i r_ij d_i: the numerators and the denominator of FORMAT.md
+    # (R^T d)_j = sum_i r_ij d_i: the numerators and the denominator of docs/format.md
     return np.einsum("...ij,...i->...j", rot, d)
 
 
 def project_points(eo, camera, xyz, angle_unit="gon"):
-    """Project object points with the FORMAT.md collinearity equations.
+    """Project object points with the docs/format.md collinearity equations.
 
     eo: ``(X0, Y0, Z0, omega, phi, kappa)`` as a sequence, a dict with those
         keys, or an ``(N, 6)`` array (one orientation per point).

@@ -1,5 +1,7 @@
 //! krarup: bundle adjustment with automatic gross error detection by the Danish method of
-//! weight reduction (T. Krarup; J. Juhl). See SPEC.md for the method and FORMAT.md for the files.
+//! weight reduction (T. Krarup; J. Juhl). The method is described in
+//! docs/method.md, the files in docs/format.md and docs/results.md, the layers in
+//! docs/architecture.md.
 
 pub mod geometry;
 pub mod io;

@@ -22,7 +22,7 @@ fn angle_unit(name: &str) -> PyResult<AngleUnit> {
     }
 }
 
-/// Absolute orientation of MODEL.csv (point,X,Y,Z) to control.csv (FORMAT.md): the
+/// Absolute orientation of MODEL.csv (point,X,Y,Z) to control.csv (docs/format.md): the
 /// 7-parameter similarity. `sigma_xy` / `sigma_z` serve when control.csv lacks the columns.
 #[pyfunction]
 #[pyo3(signature = (model, control, sigma_xy=None, sigma_z=None, angle_unit="gon", settings=None))]

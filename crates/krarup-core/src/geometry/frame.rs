@@ -1,4 +1,4 @@
-//! The frame camera and the collinearity equations (FORMAT.md, conventions).
+//! The frame camera and the collinearity equations (docs/format.md, conventions).
 
 use super::rotation::{Mat3, OpkRotation};
 

@@ -1,4 +1,4 @@
-//! Omega-phi-kappa rotations (FORMAT.md: R = R_omega * R_phi * R_kappa, image to object).
+//! Omega-phi-kappa rotations (docs/format.md: R = R_omega * R_phi * R_kappa, image to object).
 
 /// A 3x3 matrix, row-major.
 pub type Mat3 = [[f64; 3]; 3];

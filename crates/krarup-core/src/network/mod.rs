@@ -1,6 +1,6 @@
 //! The generic Gauss-Markov model: unknowns (some held fixed), observation groups of 1-3
 //! components, a residual function with its Jacobian. Levelling and distance networks, and the
-//! orientations of `crate::orient`, are all this model on the one schedule (DESIGN.md, seam 1).
+//! orientations of `crate::orient`, are all this model on the one schedule (docs/architecture.md, seam 1).
 
 mod solver;
 

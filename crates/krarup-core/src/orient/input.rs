@@ -5,7 +5,7 @@ use std::path::Path;
 
 use crate::io::{InputError, Table};
 
-/// One row of control.csv (FORMAT.md).
+/// One row of control.csv (docs/format.md).
 #[derive(Debug, Clone, PartialEq)]
 pub struct ControlRow {
     /// Point identifier.
@@ -38,7 +38,7 @@ pub fn read_model_points(path: &Path) -> Result<Vec<(String, [f64; 3])>, InputEr
     Ok(out)
 }
 
-/// Read control.csv as FORMAT.md describes it; a missing sigma column takes
+/// Read control.csv as docs/format.md describes it; a missing sigma column takes
 /// `sigma_xy` / `sigma_z`, and without them the file is refused.
 pub fn read_control(
     path: &Path,

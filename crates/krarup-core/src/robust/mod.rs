@@ -1,4 +1,4 @@
-//! Weight functions and the reweighting schedule (SPEC.md), generic over the adjustment model.
+//! Weight functions and the reweighting schedule (docs/method.md), generic over the adjustment model.
 
 mod options;
 mod reliability;

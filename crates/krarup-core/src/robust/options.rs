@@ -1,4 +1,5 @@
-//! The options of the reweighting schedule: every constant of SPEC.md, by name.
+//! The options of the reweighting schedule: every constant of the method
+//! (docs/method.md), by name.
 
 use std::fmt;
 use std::str::FromStr;
@@ -11,11 +12,11 @@ use super::weight::{Estimator, WeightFunction};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Method {
-    /// Least squares, then the drastic and the soft phase (SPEC.md section 5).
+    /// Least squares, then the drastic and the soft phase (docs/method.md, "Phases").
     Danish,
     /// Plain least squares, iterated until converged; flags nothing.
     LeastSquares,
-    /// Least squares, then iteratively reweighted Lp-norm (SPEC.md section 8).
+    /// Least squares, then iteratively reweighted Lp-norm (docs/method.md, "Phases").
     Lp,
     /// The Danish schedule with residuals standardized by each group's redundancy.
     DanishRedundancy,
@@ -300,7 +301,7 @@ pub struct Options {
     /// Convergence: largest point correction below this fraction of the flying height.
     pub convergence_ratio: f64,
     /// Also converged when a step lowers the weighted sum of squares by less than this fraction
-    /// (0: off, the SPEC.md rule alone; BAL input starts from 1e-6, as Ceres does).
+    /// (0: off, the largest-correction rule alone; BAL input starts from 1e-6, as Ceres does).
     pub function_tolerance: f64,
     /// In the reweighting phases, solve each step's reduced system only to this relative
     /// residual, by conjugate gradients preconditioned with the last factorised system (0: factorise

@@ -1,5 +1,5 @@
 //! Baarda's reliability measures of each observation group from its redundancy number, for any
-//! model that provides redundancy numbers (optional outputs, SPEC.md section 9).
+//! model that provides redundancy numbers (optional outputs, docs/precision.md).
 
 use serde::Serialize;
 

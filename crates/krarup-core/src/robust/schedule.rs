@@ -1,4 +1,4 @@
-//! The reweighting schedule of SPEC.md sections 4-8. It knows nothing about cameras: it drives
+//! The reweighting schedule of docs/method.md. It knows nothing about cameras: it drives
 //! any [`Model`] that reports residuals per observation group and takes one weighted step.
 
 use rayon::prelude::*;
@@ -49,7 +49,7 @@ pub struct GroupInfo {
     pub components: usize,
     /// A priori weight ap = (sigma_ref / sigma_group)^2.
     pub ap: f64,
-    /// For image groups: image observations of the object point in the input (SPEC.md section 3).
+    /// For image groups: image observations of the object point in the input (docs/method.md, "Observation groups and standardized residuals").
     pub rays: usize,
 }
 
@@ -73,7 +73,7 @@ pub struct ModelFailure {
     pub message: String,
 }
 
-/// An adjustment model that the schedule can drive (DESIGN.md, seam 1).
+/// An adjustment model that the schedule can drive (docs/architecture.md, seam 1).
 pub trait Model {
     /// The observation groups, in a fixed order.
     fn groups(&self) -> &[GroupInfo];
@@ -225,7 +225,7 @@ impl Status {
     }
 }
 
-/// One line of the iteration trace (SPEC.md section 5).
+/// One line of the iteration trace (docs/method.md, "Phases").
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct TraceEntry {
     /// Phase of the iteration.
@@ -253,7 +253,7 @@ pub struct Adjustment {
     pub message: Option<String>,
     /// The method that ran.
     pub method: Method,
-    /// sigma0 with the final weights (SPEC.md section 7).
+    /// sigma0 with the final weights (docs/method.md, "Final weights and gross errors").
     pub sigma0: f64,
     /// n' - u with the final weights.
     pub redundancy: i64,
@@ -329,7 +329,7 @@ impl Groups<'_> {
         p.par_iter().filter(|&&x| x < bound).count()
     }
 
-    /// sigma0 of SPEC.md section 4 and the redundancy; `weighted` includes p in the sum.
+    /// sigma0 and the redundancy (docs/method.md); `weighted` includes p in the sum.
     fn sigma0(
         &self,
         v: &[f64],
@@ -504,7 +504,7 @@ struct Runner<'m, M: Model> {
     free: usize,
     /// Normal-equation weights of the last iteration (those the current residuals belong to).
     last_weights: Vec<f64>,
-    /// danish_redundancy: the final u and p (SPEC.md section 7).
+    /// danish_redundancy: the final u and p (docs/method.md, "Final weights and gross errors").
     final_weights: Option<(Vec<f64>, Vec<f64>)>,
     /// danish_redundancy: the redundancy per component at least squares.
     ls_redundancy: Option<Vec<f64>>,
@@ -720,7 +720,7 @@ impl<M: Model> Runner<'_, M> {
     }
 
     /// u and the Danish weights of `f` from the current residuals, with the residual multiplier
-    /// of SPEC.md section 3 when `multiplier`.
+    /// of docs/method.md, "Observation groups and standardized residuals" when `multiplier`.
     fn danish_weights(
         &mut self,
         f: &WeightFunction,
@@ -986,7 +986,7 @@ fn finish<M: Model>(runner: Runner<'_, M>, outcome: Result<bool, ModelFailure>) 
             (u, p, vec![false; n], s, red)
         }
         (Method::Danish | Method::DanishRedundancy, _) => {
-            // SPEC.md section 7: final weights from the final residuals with the soft function.
+            // docs/method.md, "Final weights and gross errors": final weights from the final residuals with the soft function.
             let (u, p) = match &runner.final_weights {
                 Some(up) => up.clone(),
                 None => g.danish_weights(&r, scale, &opts.soft(), None, None),
@@ -996,7 +996,7 @@ fn finish<M: Model>(runner: Runner<'_, M>, outcome: Result<bool, ModelFailure>) 
             (u, p, gross, s, red)
         }
         (Method::Lp, _) => {
-            // SPEC.md section 8: flags by section 7's rule relative to sigma_ref; sigma0 is the
+            // Lp (docs/method.md, "Phases"): flags by the final-weight rule relative to sigma_ref; sigma0 is the
             // least-squares sigma0 of the groups not flagged.
             let (u, p) = g.danish_weights(&r, sigma_ref, &opts.soft(), None, None);
             let gross: Vec<bool> = p.iter().map(|&x| x < opts.flag_below).collect();
@@ -1016,7 +1016,7 @@ fn finish<M: Model>(runner: Runner<'_, M>, outcome: Result<bool, ModelFailure>) 
             (u, p, runner.removed.clone(), s, red)
         }
         (_, Some(e)) => {
-            // As SPEC.md section 7: final weights once more from the final residuals.
+            // As docs/method.md, "Final weights and gross errors": final weights once more from the final residuals.
             let (u, p) = g.estimator_weights(&r, scale, &e);
             let gross = estimator_flags(&e, &u, &p, opts);
             let sp = sigma0_weights(&e, &u, &p, opts);

@@ -1,4 +1,4 @@
-//! The Danish weight function (SPEC.md section 2), the Lp weights (section 8) and the
+//! The Danish weight function (docs/method.md, "The weight function"), the Lp weights ("Phases") and the
 //! M-estimator weights (docs/method.md).
 
 /// Constants of one phase of the weight function.
@@ -44,7 +44,7 @@ impl WeightFunction {
     }
 }
 
-/// The Lp-norm weight of SPEC.md section 8 for `t = sqrt(ap) r / sigma_ref` in iteration `i` (from 1).
+/// The Lp-norm weight of docs/method.md, "Phases" for `t = sqrt(ap) r / sigma_ref` in iteration `i` (from 1).
 pub fn lp_weight(t: f64, norm: f64, iteration: usize) -> f64 {
     let floor = 10f64.powi(-(iteration.min(300) as i32));
     t.max(floor).powf(norm - 2.0)
@@ -145,7 +145,7 @@ mod tests {
         }
     }
 
-    /// SPEC.md prints six significant digits: allow half a unit in the last one.
+    /// The method's weight table prints six significant digits: allow half a unit in the last one.
     fn close(a: f64, b: f64, rel: f64) -> bool {
         (a - b).abs() <= rel.max(5e-6) * b.abs()
     }

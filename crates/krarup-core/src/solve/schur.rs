@@ -159,7 +159,7 @@ pub struct CentreObservation {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum StepRule {
     /// Gauss-Newton; only a step that would increase the weighted sum of squares is retried
-    /// with Levenberg-Marquardt damping (good approximations: SPEC.md section 1).
+    /// with Levenberg-Marquardt damping (good approximations: docs/method.md, "One iteration").
     GaussNewton,
     /// Levenberg-Marquardt throughout, the damping carried from step to step (poor starting
     /// values, no datum: the damping also fixes the gauge).
@@ -1601,7 +1601,7 @@ impl PointMajor {
 }
 
 /// The median over images of the distance from the projection centre to the median of the
-/// points it observes (SPEC.md section 6).
+/// points it observes (docs/method.md, "Convergence and resolved points").
 fn viewing_distance<const B: usize, P: Projector<B>>(
     problem: &SchurProblem<B>,
     projector: &P,
@@ -1787,7 +1787,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
             lambda = lambda.max(step.image_damping);
             // Levenberg-Marquardt: a rejected step is first shortened along its own direction
             // (a descent direction), which costs residuals only, before a new solve with more
-            // damping. Gauss-Newton (projects) retries with damping as SPEC.md section 1 says.
+            // damping. Gauss-Newton (projects) retries with damping as docs/method.md, "One iteration" says.
             let lengths: &[f64] = match self.rule {
                 StepRule::LevenbergMarquardt => &[1.0, 0.5, 0.25],
                 _ => &[1.0],

@@ -1,4 +1,4 @@
-//! Precision and reliability of the bundle, optional outputs (SPEC.md section 9): the cofactors
+//! Precision and reliability of the bundle, optional outputs (docs/precision.md): the cofactors
 //! of the unknowns and the redundancy numbers, from the inverse of the reduced system on its
 //! own sparsity pattern. With N = [U W; W^T V] and S = U - W V^-1 W^T:
 //! Q_cc = S^-1, Q_cp = -S^-1 W V^-1, Q_pp = V^-1 + V^-1 W^T S^-1 W V^-1; each needs only the
