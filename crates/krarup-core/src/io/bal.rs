@@ -2,10 +2,13 @@
 //! counts; then one line per observation (camera, point, x, y); then the nine parameters of
 //! each camera and the three coordinates of each point, whitespace separated.
 
+use std::collections::HashSet;
+use std::hash::{BuildHasherDefault, Hasher};
 use std::io::Read;
 use std::path::{Path, PathBuf};
+use std::sync::mpsc;
 
-use super::table::InputError;
+use super::table::{open_regular, InputError};
 use crate::geometry::BalParams;
 use crate::robust::Options;
 
@@ -22,105 +25,343 @@ pub struct BalProblem {
     pub observations: Vec<(u32, u32, [f64; 2])>,
 }
 
-struct Tokens<'a> {
-    path: &'a Path,
-    text: &'a str,
-    pos: usize,
-    line: usize,
+/// Text is parsed in chunks of about this size, each ending after a whitespace byte.
+const CHUNK: usize = 1 << 18;
+/// The longest number or index taken (a double needs 25 characters at most).
+const MAX_TOKEN: usize = 200;
+/// The most bytes of text a number may take on average, whitespace included; with
+/// [`SLACK`], what a file may hold for the numbers read so far. Keeps memory and time
+/// proportional to the content when a small `.bz2` inflates to gigabytes of blanks.
+pub const MAX_BYTES_PER_NUMBER: u64 = 128;
+const SLACK: u64 = 1 << 16;
+
+/// Decompressed chunks in flight between the decompressing thread and the parser.
+const CHUNKS_IN_FLIGHT: usize = 4;
+
+/// Reads text in chunks that end after a whitespace byte (or at the end of the text), so
+/// that no token is split between two chunks.
+struct Chunker<R> {
+    reader: R,
+    /// The size of a chunk (at least twice [`MAX_TOKEN`]).
+    size: usize,
+    /// The start of a token that the last chunk cut.
+    carry: Vec<u8>,
 }
 
-impl<'a> Tokens<'a> {
-    fn next(&mut self, what: &str) -> Result<(&'a str, usize), InputError> {
-        let bytes = self.text.as_bytes();
-        while self.pos < bytes.len() && bytes[self.pos].is_ascii_whitespace() {
-            if bytes[self.pos] == b'\n' {
-                self.line += 1;
+impl<R: Read> Chunker<R> {
+    /// The next chunk, filled into `buf`; `None` at the end.
+    fn next(&mut self, mut buf: Vec<u8>) -> std::io::Result<Option<Vec<u8>>> {
+        buf.clear();
+        buf.append(&mut self.carry);
+        loop {
+            let len = buf.len();
+            buf.resize(len.max(self.size / 2) + self.size / 2, 0);
+            let n = loop {
+                match self.reader.read(&mut buf[len..]) {
+                    Ok(n) => break n,
+                    Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+                    Err(e) => return Err(e),
+                }
+            };
+            buf.truncate(len + n);
+            if n == 0 {
+                return Ok((!buf.is_empty()).then_some(buf));
             }
-            self.pos += 1;
+            if buf.len() >= self.size / 2 {
+                // A chunk without whitespace is one token too long to be a number: the
+                // parser refuses it, so it may be handed on whole.
+                if let Some(i) = buf.iter().rposition(u8::is_ascii_whitespace) {
+                    self.carry.extend_from_slice(&buf[i + 1..]);
+                    buf.truncate(i + 1);
+                }
+                return Ok(Some(buf));
+            }
         }
-        if self.pos >= bytes.len() {
-            return Err(InputError::new(
-                self.path,
-                Some(self.line),
-                Some(what),
-                "the file ends early",
+    }
+}
+
+/// Where the chunks come from: the file itself, or a thread that decompresses it.
+enum Source {
+    Plain(Chunker<std::fs::File>),
+    Thread {
+        chunks: mpsc::Receiver<std::io::Result<Vec<u8>>>,
+        spare: mpsc::SyncSender<Vec<u8>>,
+    },
+}
+
+impl Source {
+    fn next(&mut self, used: Vec<u8>) -> std::io::Result<Option<Vec<u8>>> {
+        match self {
+            Source::Plain(c) => c.next(used),
+            Source::Thread { chunks, spare } => {
+                // Hand the used buffer back; if the decompressor has enough, drop it.
+                let _ = spare.try_send(used);
+                match chunks.recv() {
+                    Ok(Ok(c)) if !c.is_empty() => Ok(Some(c)),
+                    Ok(Ok(_)) | Err(_) => Ok(None),
+                    Ok(Err(e)) => Err(e),
+                }
+            }
+        }
+    }
+}
+
+/// Decompress `file` chunk by chunk into `chunks` until the end, an error, or the parser
+/// has hung up.
+fn decompress(
+    file: std::fs::File,
+    chunks: mpsc::SyncSender<std::io::Result<Vec<u8>>>,
+    spare: mpsc::Receiver<Vec<u8>>,
+) {
+    let mut chunker = Chunker {
+        reader: bzip2::read::MultiBzDecoder::new(file),
+        size: CHUNK,
+        carry: Vec::new(),
+    };
+    loop {
+        let buf = spare.try_recv().unwrap_or_default();
+        // An empty chunk says the end.
+        let (next, end) = match chunker.next(buf) {
+            Ok(Some(c)) => (Ok(c), false),
+            Ok(None) => (Ok(Vec::new()), true),
+            Err(e) => (Err(e), true),
+        };
+        if chunks.send(next).is_err() || end {
+            return;
+        }
+    }
+}
+
+/// A hasher for pairs of indices (the default one is several times slower and its
+/// protection against chosen collisions is not needed for counting duplicates).
+#[derive(Default)]
+struct PairHasher(u64);
+
+impl Hasher for PairHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.write_u64(u64::from(b));
+        }
+    }
+
+    fn write_u32(&mut self, v: u32) {
+        self.write_u64(u64::from(v));
+    }
+
+    fn write_u64(&mut self, v: u64) {
+        self.0 = (self.0.rotate_left(29) ^ v).wrapping_mul(0x9e37_79b9_7f4a_7c15);
+    }
+}
+
+struct Tokens<'a> {
+    path: &'a Path,
+    /// Whether the text is the decompressed content of a `.bz2` (for messages).
+    compressed: bool,
+    source: Source,
+    chunk: Vec<u8>,
+    pos: usize,
+    /// Bytes of the chunks before this one.
+    before: u64,
+    /// Tokens read so far.
+    tokens: u64,
+    line: usize,
+    ended: bool,
+}
+
+impl Tokens<'_> {
+    fn err(&self, line: usize, what: &str, message: impl Into<String>) -> InputError {
+        InputError::new(self.path, Some(line), Some(what), message)
+    }
+
+    /// Move on to the next chunk; false at the end of the text.
+    fn refill(&mut self, what: &str) -> Result<bool, InputError> {
+        if self.ended {
+            return Ok(false);
+        }
+        self.before += self.chunk.len() as u64;
+        if self.before > self.tokens * MAX_BYTES_PER_NUMBER + SLACK {
+            let text = if self.compressed {
+                "decompressed text"
+            } else {
+                "text"
+            };
+            return Err(self.err(
+                self.line,
+                what,
+                format!(
+                    "{} bytes of {text} hold only {} numbers (at most {MAX_BYTES_PER_NUMBER} bytes a number are allowed): this is not a BAL file",
+                    self.before, self.tokens
+                ),
             ));
         }
-        let start = self.pos;
-        while self.pos < bytes.len() && !bytes[self.pos].is_ascii_whitespace() {
-            self.pos += 1;
+        let used = std::mem::take(&mut self.chunk);
+        match self.source.next(used) {
+            Ok(Some(c)) => {
+                self.chunk = c;
+                self.pos = 0;
+                Ok(true)
+            }
+            Ok(None) => {
+                self.ended = true;
+                Ok(false)
+            }
+            Err(e) => {
+                let what_failed = if self.compressed {
+                    "cannot decompress the bzip2 file"
+                } else {
+                    "cannot read the file"
+                };
+                Err(self.err(self.line, what, format!("{what_failed}: {e}")))
+            }
         }
-        Ok((&self.text[start..self.pos], self.line))
+    }
+
+    /// The next token and its line.
+    fn next(&mut self, what: &str) -> Result<(std::ops::Range<usize>, usize), InputError> {
+        self.next_or_end(what)?
+            .ok_or_else(|| self.err(self.line, what, "the file ends early"))
+    }
+
+    /// The next token and its line, or `None` at the end of the text.
+    fn next_or_end(
+        &mut self,
+        what: &str,
+    ) -> Result<Option<(std::ops::Range<usize>, usize)>, InputError> {
+        loop {
+            let bytes = &self.chunk[self.pos..];
+            let blank = bytes
+                .iter()
+                .position(|b| !b.is_ascii_whitespace())
+                .unwrap_or(bytes.len());
+            self.line += bytes[..blank].iter().filter(|&&b| b == b'\n').count();
+            self.pos += blank;
+            if self.pos < self.chunk.len() {
+                break;
+            }
+            if !self.refill(what)? {
+                return Ok(None);
+            }
+        }
+        let start = self.pos;
+        let len = self.chunk[start..]
+            .iter()
+            .position(u8::is_ascii_whitespace)
+            .unwrap_or(self.chunk.len() - start);
+        self.pos += len;
+        self.tokens += 1;
+        if len > MAX_TOKEN {
+            return Err(self.err(
+                self.line,
+                what,
+                format!("a word of more than {MAX_TOKEN} characters is not a number"),
+            ));
+        }
+        Ok(Some((start..self.pos, self.line)))
+    }
+
+    fn text(&self, token: std::ops::Range<usize>) -> std::borrow::Cow<'_, str> {
+        String::from_utf8_lossy(&self.chunk[token])
     }
 
     fn number(&mut self, what: &str) -> Result<f64, InputError> {
         let (tok, line) = self.next(what)?;
-        match tok.parse::<f64>() {
-            Ok(v) if v.is_finite() => Ok(v),
-            _ => Err(InputError::new(
-                self.path,
-                Some(line),
-                Some(what),
-                format!("'{tok}' is not a finite number"),
+        match std::str::from_utf8(&self.chunk[tok.clone()]).map(str::parse::<f64>) {
+            Ok(Ok(v)) if v.is_finite() => Ok(v),
+            _ => Err(self.err(
+                line,
+                what,
+                format!("'{}' is not a finite number", self.text(tok)),
             )),
         }
     }
 
     fn index(&mut self, what: &str, limit: usize) -> Result<u32, InputError> {
         let (tok, line) = self.next(what)?;
-        match tok.parse::<u64>() {
-            Ok(v) if (v as usize) < limit => Ok(v as u32),
-            Ok(v) => Err(InputError::new(
-                self.path,
-                Some(line),
-                Some(what),
+        match std::str::from_utf8(&self.chunk[tok.clone()]).map(str::parse::<u64>) {
+            Ok(Ok(v)) if v < limit as u64 => Ok(v as u32),
+            Ok(Ok(v)) => Err(self.err(
+                line,
+                what,
                 format!("index {v} is out of range (there are {limit})"),
             )),
-            Err(_) => Err(InputError::new(
-                self.path,
-                Some(line),
-                Some(what),
-                format!("'{tok}' is not an index"),
+            _ => Err(self.err(
+                line,
+                what,
+                format!("'{}' is not an index", self.text(tok)),
             )),
         }
     }
 }
 
-/// Read a BAL file (`.bz2` is decompressed).
+/// Read a BAL file (`.bz2` is decompressed, every stream of it, on a second thread while the
+/// text is parsed). Memory stays proportional to the content: nothing is reserved for more
+/// items than the file's bytes can hold, and text that holds fewer numbers than
+/// [`MAX_BYTES_PER_NUMBER`] allows is refused as it is read.
 pub fn read_bal(path: &Path) -> Result<BalProblem, InputError> {
-    let raw = std::fs::read(path)
-        .map_err(|e| InputError::new(path, None, None, format!("cannot read the file: {e}")))?;
-    let text = if path.extension().is_some_and(|e| e == "bz2") {
-        let mut s = String::new();
-        bzip2::read::BzDecoder::new(raw.as_slice())
-            .read_to_string(&mut s)
-            .map_err(|e| {
-                InputError::new(
-                    path,
-                    None,
-                    None,
-                    format!("cannot decompress the bzip2 file: {e}"),
-                )
-            })?;
-        s
+    let (file, size) = open_regular(path, "the file")?;
+    let compressed = path.extension().is_some_and(|e| e == "bz2");
+    // bzip2 makes BAL text 3 to 5 times smaller: a guess for the first reservations only.
+    let bytes = if compressed {
+        size.saturating_mul(8)
     } else {
-        String::from_utf8(raw)
-            .map_err(|_| InputError::new(path, None, None, "the file is not text"))?
+        size
     };
+    if !compressed {
+        // Small files get small buffers.
+        let size = usize::try_from(size).unwrap_or(CHUNK).clamp(8 * MAX_TOKEN, CHUNK);
+        let source = Source::Plain(Chunker {
+            reader: file,
+            size,
+            carry: Vec::new(),
+        });
+        return parse(path, false, source, bytes);
+    }
+    std::thread::scope(|scope| {
+        let (chunk_tx, chunks) = mpsc::sync_channel(CHUNKS_IN_FLIGHT);
+        let (spare, spare_rx) = mpsc::sync_channel(CHUNKS_IN_FLIGHT);
+        scope.spawn(move || decompress(file, chunk_tx, spare_rx));
+        // The parser owns the receiving ends: returning (early, on an error) hangs up, and
+        // the decompressing thread stops at its next chunk.
+        parse(path, true, Source::Thread { chunks, spare }, bytes)
+    })
+}
+
+fn parse(
+    path: &Path,
+    compressed: bool,
+    source: Source,
+    bytes: u64,
+) -> Result<BalProblem, InputError> {
     let mut t = Tokens {
         path,
-        text: &text,
+        compressed,
+        source,
+        chunk: Vec::new(),
         pos: 0,
+        before: 0,
+        tokens: 0,
         line: 1,
+        ended: false,
     };
+    // A byte order mark, as the CSV reader accepts it.
+    if t.refill("num_cameras")? && t.chunk.starts_with("\u{feff}".as_bytes()) {
+        t.pos = 3;
+    }
     let counts = [
         t.index("num_cameras", u32::MAX as usize)?,
         t.index("num_points", u32::MAX as usize)?,
         t.index("num_observations", u32::MAX as usize)?,
     ];
     let (nc, np, no) = (counts[0] as usize, counts[1] as usize, counts[2] as usize);
-    let mut observations = Vec::with_capacity(no);
-    let mut seen = std::collections::HashSet::with_capacity(no);
+    // No reservation beyond what the bytes can hold: a number takes 2 bytes at least.
+    let fits = |numbers: u64| usize::try_from(bytes / (2 * numbers)).unwrap_or(usize::MAX);
+    let mut observations = Vec::with_capacity(no.min(fits(4)));
+    let mut seen: HashSet<(u32, u32), BuildHasherDefault<PairHasher>> =
+        HashSet::with_capacity_and_hasher(no.min(fits(4)), Default::default());
     for _ in 0..no {
         let c = t.index("camera_index", nc)?;
         let line = t.line;
@@ -136,7 +377,8 @@ pub fn read_bal(path: &Path) -> Result<BalProblem, InputError> {
         }
         observations.push((c, p, xy));
     }
-    let mut cameras = Vec::with_capacity(nc);
+    drop(seen);
+    let mut cameras = Vec::with_capacity(nc.min(fits(9)));
     for _ in 0..nc {
         let mut c = [0.0; 9];
         for (k, v) in c.iter_mut().enumerate() {
@@ -144,16 +386,16 @@ pub fn read_bal(path: &Path) -> Result<BalProblem, InputError> {
         }
         cameras.push(c);
     }
-    let mut points = Vec::with_capacity(np);
+    let mut points = Vec::with_capacity(np.min(fits(3)));
     for _ in 0..np {
         points.push([t.number("X")?, t.number("Y")?, t.number("Z")?]);
     }
-    if let Ok((tok, line)) = t.next("end") {
+    if let Some((tok, line)) = t.next_or_end("end")? {
         return Err(InputError::new(
             path,
             Some(line),
             None,
-            format!("unexpected '{tok}' after the last point"),
+            format!("unexpected '{}' after the last point", t.text(tok)),
         ));
     }
     Ok(BalProblem {

@@ -21,7 +21,7 @@ use std::collections::{HashMap, HashSet};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use super::table::InputError;
+use super::table::{read_regular, read_regular_bytes, InputError};
 use crate::geometry::{CameraModel, Intrinsics, MAX_INTRINSICS};
 use crate::robust::Options;
 
@@ -316,43 +316,26 @@ pub fn read_colmap(path: &Path) -> Result<ColmapModel, InputError> {
     } else {
         path.to_path_buf()
     };
-    let all_there = |f: ColmapFormat| f.file_names().iter().all(|n| folder.join(n).is_file());
-    let format = if all_there(ColmapFormat::Binary) {
+    let format = if all_there(&folder, ColmapFormat::Binary) {
         ColmapFormat::Binary
-    } else if all_there(ColmapFormat::Text) {
+    } else if all_there(&folder, ColmapFormat::Text) {
         ColmapFormat::Text
     } else {
-        let partial = [ColmapFormat::Binary, ColmapFormat::Text]
-            .into_iter()
-            .find(|f| folder.join(&f.file_names()[0]).is_file());
-        let message = match partial {
-            Some(f) => {
-                let missing: Vec<String> = f
-                    .file_names()
-                    .into_iter()
-                    .filter(|n| !folder.join(n).is_file())
-                    .collect();
-                format!(
-                    "the COLMAP model is incomplete: {} missing",
-                    missing.join(", ")
-                )
-            }
-            None => "no COLMAP model here: expected cameras, images and points3D (.bin or .txt)"
-                .to_string(),
-        };
-        return Err(InputError::new(&folder, None, None, message));
+        return Err(incomplete_model(&folder).unwrap_or_else(|| {
+            InputError::new(
+                &folder,
+                None,
+                None,
+                "no COLMAP model here: expected cameras, images and points3D (.bin or .txt)",
+            )
+        }));
     };
     let files: Vec<PathBuf> = format.file_names().iter().map(|n| folder.join(n)).collect();
-    let raw = |p: &Path| {
-        std::fs::read(p)
-            .map_err(|e| InputError::new(p, None, None, format!("cannot read the file: {e}")))
-    };
+    // Refused unless regular files (a FIFO would block, /dev/zero read without end).
+    let raw = |p: &Path| read_regular_bytes(p, "the file");
     let (cameras, images, points, locs) = match format {
         ColmapFormat::Text => {
-            let text = |p: &Path| {
-                String::from_utf8(raw(p)?)
-                    .map_err(|_| InputError::new(p, None, None, "the file is not UTF-8 text"))
-            };
+            let text = |p: &Path| read_regular(p, "the file");
             let (cameras, lc) = read_cameras_text(&files[0], &text(&files[0])?)?;
             let (images, li) = read_images_text(&files[1], &text(&files[1])?)?;
             let (points, lp) = read_points_text(&files[2], &text(&files[2])?)?;
@@ -392,6 +375,49 @@ pub fn read_colmap(path: &Path) -> Result<ColmapModel, InputError> {
     };
     check(&model, &files, &locs)?;
     Ok(model)
+}
+
+/// Whether `folder` holds the three files of `format` (something by each name: what is not a
+/// regular file is refused when it is read).
+fn all_there(folder: &Path, format: ColmapFormat) -> bool {
+    format.file_names().iter().all(|n| folder.join(n).exists())
+}
+
+/// The error for a folder that holds some of a COLMAP model's files but not all three of one
+/// format: the folder is taken as a COLMAP model, and the message says which files are
+/// missing. `None` when the folder holds none of them, or a whole model.
+pub(crate) fn incomplete_model(folder: &Path) -> Option<InputError> {
+    let formats = [ColmapFormat::Binary, ColmapFormat::Text];
+    if formats.iter().any(|&f| all_there(folder, f)) {
+        return None;
+    }
+    let held = |f: ColmapFormat| -> Vec<String> {
+        f.file_names()
+            .into_iter()
+            .filter(|n| folder.join(n).exists())
+            .collect()
+    };
+    // The format with more of its files there (binary on a tie, as COLMAP reads it first).
+    let format = formats.into_iter().max_by_key(|&f| (held(f).len(), f == ColmapFormat::Binary))?;
+    let present = held(format);
+    if present.is_empty() {
+        return None;
+    }
+    let missing: Vec<String> = format
+        .file_names()
+        .into_iter()
+        .filter(|n| !present.contains(n))
+        .collect();
+    Some(InputError::new(
+        folder,
+        None,
+        None,
+        format!(
+            "the folder is taken as a COLMAP model (it holds {}), but it is incomplete: {} missing",
+            present.join(", "),
+            missing.join(", ")
+        ),
+    ))
 }
 
 /// The checks across the three files: unique ids, references that exist, tracks that agree
@@ -602,6 +628,17 @@ impl<'a> Fields<'a> {
     }
 }
 
+/// 3D point ids from here up (`u64::MAX` included, COLMAP's "no point") are negative numbers
+/// written as unsigned: ids count from 0 (COLMAP's from 1).
+const NEGATIVE: u64 = 1 << 63;
+
+const TOO_LARGE: &str = "too large for a 3D point id (ids from 9223372036854775808 up are negative numbers written unsigned)";
+
+/// The message for a negative 3D point id, as written (binary: as a signed integer).
+fn negative_id(id: &str) -> String {
+    format!("the 3D point id {id} is negative: ids count from 0 (only a 2D point's -1 means 'no 3D point')")
+}
+
 /// Data lines: (line number, text), skipping comments and blank lines.
 fn data_lines(text: &str) -> impl Iterator<Item = (usize, &str)> {
     text.lines()
@@ -694,7 +731,11 @@ fn read_images_text(
                 None
             } else {
                 match tok.parse::<u64>() {
-                    Ok(v) if v != u64::MAX => Some(v),
+                    Ok(v) if v < NEGATIVE => Some(v),
+                    Ok(_) => return Err(g.err(&field, format!("'{tok}' is {TOO_LARGE}"))),
+                    _ if tok.starts_with('-') && tok[1..].parse::<u64>().is_ok() => {
+                        return Err(g.err(&field, negative_id(tok)))
+                    }
                     _ => {
                         return Err(g.err(
                             &field,
@@ -726,10 +767,15 @@ fn read_points_text(path: &Path, text: &str) -> Result<(Vec<ColmapPoint3D>, Vec<
     let mut locs = Vec::new();
     for (line, l) in data_lines(text) {
         let mut f = Fields::new(path, line, l);
-        let id: u64 = f.integer("POINT3D_ID", "a 3D point id")?;
-        if id == u64::MAX {
-            return Err(f.err("POINT3D_ID", "the id 18446744073709551615 means 'no point'"));
-        }
+        let id = f.next("POINT3D_ID")?;
+        let id: u64 = match id.parse::<u64>() {
+            Ok(v) if v < NEGATIVE => v,
+            Ok(_) => return Err(f.err("POINT3D_ID", format!("'{id}' is {TOO_LARGE}"))),
+            Err(_) if id.starts_with('-') && id[1..].parse::<u64>().is_ok() => {
+                return Err(f.err("POINT3D_ID", negative_id(id)))
+            }
+            Err(_) => return Err(f.err("POINT3D_ID", format!("'{id}' is not a 3D point id"))),
+        };
         let xyz = [f.number("X")?, f.number("Y")?, f.number("Z")?];
         let rgb = [
             f.integer::<u8>("R", "a colour value (0 to 255)")?,
@@ -1028,7 +1074,11 @@ fn read_images_binary(
         for k in 0..m {
             let x = b.f64(&format!("POINTS2D[{k}].X"))?;
             let y = b.f64(&format!("POINTS2D[{k}].Y"))?;
-            let id = b.u64(&format!("POINTS2D[{k}].POINT3D_ID"))?;
+            let field = format!("POINTS2D[{k}].POINT3D_ID");
+            let id = b.u64(&field)?;
+            if (NEGATIVE..u64::MAX).contains(&id) {
+                return Err(b.err(&field, negative_id(&(id as i64).to_string())));
+            }
             points2d.push(ColmapPoint2D {
                 xy: [x, y],
                 point3d: (id != u64::MAX).then_some(id),
@@ -1060,8 +1110,8 @@ fn read_points_binary(
     for r in 1..=n {
         b.begin(r);
         let id = b.u64("POINT3D_ID")?;
-        if id == u64::MAX {
-            return Err(b.err("POINT3D_ID", "the id 18446744073709551615 means 'no point'"));
+        if id >= NEGATIVE {
+            return Err(b.err("POINT3D_ID", negative_id(&(id as i64).to_string())));
         }
         let xyz = [b.f64("X")?, b.f64("Y")?, b.f64("Z")?];
         let rgb = b.take::<3>("RGB")?;

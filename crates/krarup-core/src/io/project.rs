@@ -3,7 +3,7 @@
 use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 
-use super::table::{InputError, Table};
+use super::table::{read_regular, InputError, Table};
 use crate::geometry::{Calibration, FrameCamera, PARAMETERS, PARAMETER_NAMES};
 use crate::problem::{
     forward_intersection, Block, Camera, CameraId, ControlPoint, Estimated, GnssCentre, Image,
@@ -364,14 +364,14 @@ fn read_files(path: &Path) -> Result<Project, InputError> {
     } else {
         path.to_path_buf()
     };
-    let text = std::fs::read_to_string(&toml_path).map_err(|e| {
-        InputError::new(
-            &toml_path,
-            None,
-            None,
-            format!("cannot read the project file: {e}"),
-        )
-    })?;
+    if path.is_dir() && !toml_path.exists() {
+        // A folder with some of a COLMAP model's files is taken as a COLMAP model: say which
+        // of its files is missing rather than that project.toml is.
+        if let Some(e) = super::colmap::incomplete_model(path) {
+            return Err(e);
+        }
+    }
+    let text = read_regular(&toml_path, "the project file")?;
     let root: toml::Table = text.parse().map_err(|e: toml::de::Error| {
         InputError::new(
             &toml_path,

@@ -49,6 +49,81 @@ impl fmt::Display for InputError {
 
 impl std::error::Error for InputError {}
 
+/// What a path that is not a regular file is, for messages.
+fn kind_of(file_type: std::fs::FileType) -> &'static str {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::FileTypeExt;
+        if file_type.is_fifo() {
+            return "a named pipe (FIFO)";
+        }
+        if file_type.is_char_device() {
+            return "a character device";
+        }
+        if file_type.is_block_device() {
+            return "a block device";
+        }
+        if file_type.is_socket() {
+            return "a socket";
+        }
+    }
+    if file_type.is_dir() {
+        "a directory"
+    } else {
+        "not a regular file"
+    }
+}
+
+/// Open `path` (`what` it is, for messages: "the file", "the project file") for reading,
+/// with its size, if it is a regular file (links followed). A FIFO, a device, a socket or a
+/// directory is refused from its metadata before it is opened: opening a FIFO blocks, and a
+/// device such as /dev/zero reads without end.
+pub(crate) fn open_regular(path: &Path, what: &str) -> Result<(std::fs::File, u64), InputError> {
+    let fail = |message: String| InputError::new(path, None, None, message);
+    let not_regular = |t| format!("cannot read {what}: it is {}, not a regular file", kind_of(t));
+    let meta = std::fs::metadata(path).map_err(|e| fail(format!("cannot read {what}: {e}")))?;
+    if !meta.is_file() {
+        return Err(fail(not_regular(meta.file_type())));
+    }
+    let file =
+        std::fs::File::open(path).map_err(|e| fail(format!("cannot read {what}: {e}")))?;
+    // What was opened may have been swapped for something else meanwhile.
+    let meta = file
+        .metadata()
+        .map_err(|e| fail(format!("cannot read {what}: {e}")))?;
+    if !meta.is_file() {
+        return Err(fail(not_regular(meta.file_type())));
+    }
+    Ok((file, meta.len()))
+}
+
+/// The bytes of a regular file (see [`open_regular`]), at most as many as its size said
+/// when it was opened: memory is bounded by the file's own size.
+pub(crate) fn read_regular_bytes(path: &Path, what: &str) -> Result<Vec<u8>, InputError> {
+    use std::io::Read;
+    let (file, size) = open_regular(path, what)?;
+    let mut bytes = Vec::with_capacity(usize::try_from(size).unwrap_or(0));
+    file.take(size)
+        .read_to_end(&mut bytes)
+        .map_err(|e| InputError::new(path, None, None, format!("cannot read {what}: {e}")))?;
+    Ok(bytes)
+}
+
+/// The whole of a regular file as text (see [`open_regular`]), at most as many bytes as its
+/// size said when it was opened. A byte order mark at the start is dropped.
+pub(crate) fn read_regular(path: &Path, what: &str) -> Result<String, InputError> {
+    let bytes = read_regular_bytes(path, what)?;
+    let mut text = String::from_utf8(bytes).map_err(|e| {
+        let at = e.utf8_error().valid_up_to();
+        let line = 1 + e.as_bytes()[..at].iter().filter(|&&b| b == b'\n').count();
+        InputError::new(path, Some(line), None, "the text is not valid UTF-8")
+    })?;
+    if text.starts_with('\u{feff}') {
+        text.drain(..3);
+    }
+    Ok(text)
+}
+
 /// One row of a table, with access to its fields by column name.
 pub struct Row<'t> {
     table: &'t Table,
@@ -68,8 +143,7 @@ pub struct Table {
 impl Table {
     /// Read a CSV file with a header row; `required` columns must be present.
     pub fn read(path: &Path, required: &[&str]) -> Result<Table, InputError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| InputError::new(path, None, None, format!("cannot read the file: {e}")))?;
+        let text = read_regular(path, "the file")?;
         let mut reader = csv::ReaderBuilder::new()
             .has_headers(true)
             .trim(csv::Trim::All)
