@@ -42,7 +42,7 @@ const CHUNKS_IN_FLIGHT: usize = 4;
 /// that no token is split between two chunks.
 struct Chunker<R> {
     reader: R,
-    /// The size of a chunk (at least twice [`MAX_TOKEN`]).
+    /// The size of the next chunk (more than twice [`MAX_TOKEN`]).
     size: usize,
     /// The start of a token that the last chunk cut.
     carry: Vec<u8>,
@@ -68,6 +68,8 @@ impl<R: Read> Chunker<R> {
                 return Ok((!buf.is_empty()).then_some(buf));
             }
             if buf.len() >= self.size / 2 {
+                // Small files get small buffers; large ones up to [`CHUNK`].
+                self.size = (2 * self.size).min(CHUNK);
                 // A chunk without whitespace is one token too long to be a number: the
                 // parser refuses it, so it may be handed on whole.
                 if let Some(i) = buf.iter().rposition(u8::is_ascii_whitespace) {
@@ -115,7 +117,7 @@ fn decompress(
 ) {
     let mut chunker = Chunker {
         reader: bzip2::read::MultiBzDecoder::new(file),
-        size: CHUNK,
+        size: 16 * MAX_TOKEN,
         carry: Vec::new(),
     };
     loop {
@@ -311,8 +313,7 @@ pub fn read_bal(path: &Path) -> Result<BalProblem, InputError> {
         size
     };
     if !compressed {
-        // Small files get small buffers.
-        let size = usize::try_from(size).unwrap_or(CHUNK).clamp(8 * MAX_TOKEN, CHUNK);
+        let size = usize::try_from(size).unwrap_or(CHUNK).clamp(16 * MAX_TOKEN, CHUNK);
         let source = Source::Plain(Chunker {
             reader: file,
             size,
