@@ -276,7 +276,11 @@ fn byte(rng: &mut Rng, binary: bool) -> u8 {
 fn mutate(rng: &mut Rng, seed: &[u8], binary: bool) -> Vec<u8> {
     let mut data = seed.to_vec();
     // Mostly one change, so that the reader gets past it and on to the rest.
-    let changes = if rng.below(4) == 0 { 2 + rng.below(3) } else { 1 };
+    let changes = if rng.below(4) == 0 {
+        2 + rng.below(3)
+    } else {
+        1
+    };
     for _ in 0..changes {
         let n = data.len();
         let at = rng.below(n + 1);
@@ -500,7 +504,12 @@ soft_max_iterations = 20
     let images = "image,camera,X0,Y0,Z0,omega,phi,kappa,fixed\n\
         1,c,0,0,100,0,0,0,0\n2,c,30,0,100,0.1,0,0,0\n3,c,,,,,,,\n";
     let mut obs = String::from("image,point,x,y,sigma\n");
-    let pts = [(1, 0.0, 0.0), (2, 10.0, 0.0), (3, 0.0, 10.0), (4, 10.0, 10.0)];
+    let pts = [
+        (1, 0.0, 0.0),
+        (2, 10.0, 0.0),
+        (3, 0.0, 10.0),
+        (4, 10.0, 10.0),
+    ];
     for im in 1..=3 {
         for (k, (p, x, y)) in pts.iter().enumerate() {
             let s = if k == 0 { "0.004" } else { "" };
@@ -565,7 +574,10 @@ fn fuzz_folder(
             size += bytes.len();
             std::fs::write(dir.join(file), &bytes).unwrap();
         }
-        let what = format!("{name} iteration {i} ({})", dir.join(&files[victim].0).display());
+        let what = format!(
+            "{name} iteration {i} ({})",
+            dir.join(&files[victim].0).display()
+        );
         let path = dir.clone();
         let (outcome, peak) = measured(&what, move || read(&path));
         check_bound(&what, size, peak, limit);
@@ -609,16 +621,18 @@ fn fuzz_bal_text() {
         std::fs::write(&path, &data).unwrap();
         let what = format!("BAL text iteration {i} ({})", path.display());
         let p = path.clone();
-        let (outcome, peak) = measured(&what, move || {
-            read_bal(&p).map(|_| ()).map_err(input_error)
-        });
+        let (outcome, peak) =
+            measured(&what, move || read_bal(&p).map(|_| ()).map_err(input_error));
         check_bound(&what, data.len(), peak, READER_BOUND);
         let _ = std::fs::remove_file(&path);
         if let Err(message) = &outcome {
             if verbose() {
                 eprintln!("{message}");
             }
-            assert!(message.starts_with(&path.display().to_string()), "{message}");
+            assert!(
+                message.starts_with(&path.display().to_string()),
+                "{message}"
+            );
             refused += 1;
         } else {
             ok += 1;
@@ -652,16 +666,18 @@ fn fuzz_bal_bz2() {
         std::fs::write(&path, &bytes).unwrap();
         let what = format!("BAL bz2 iteration {i} ({})", path.display());
         let p = path.clone();
-        let (outcome, peak) = measured(&what, move || {
-            read_bal(&p).map(|_| ()).map_err(input_error)
-        });
+        let (outcome, peak) =
+            measured(&what, move || read_bal(&p).map(|_| ()).map_err(input_error));
         check_bound(&what, text.len().max(bytes.len()), peak, BZ2_BOUND);
         let _ = std::fs::remove_file(&path);
         if let Err(message) = &outcome {
             if verbose() {
                 eprintln!("{message}");
             }
-            assert!(message.starts_with(&path.display().to_string()), "{message}");
+            assert!(
+                message.starts_with(&path.display().to_string()),
+                "{message}"
+            );
             refused += 1;
         } else {
             ok += 1;
@@ -710,12 +726,26 @@ fn fuzz_project() {
     let demo = repo().join("python/krarup/examples/demo");
     let demo: Vec<(String, Vec<u8>)> = files_of(&demo)
         .into_iter()
-        .filter(|(n, _)| ["project.toml", "images.csv", "observations.csv", "control.csv"].contains(&n.as_str()))
+        .filter(|(n, _)| {
+            [
+                "project.toml",
+                "images.csv",
+                "observations.csv",
+                "control.csv",
+            ]
+            .contains(&n.as_str())
+        })
         .collect();
-    let (ok, refused) = fuzz_folder("project", &[demo, full_project()], false, PROJECT_BOUND, |p| {
-        // The block checks as well (datum, approximations): they see mutated blocks too.
-        read_project(p).map(|_| ()).map_err(|e| e.to_string())
-    });
+    let (ok, refused) = fuzz_folder(
+        "project",
+        &[demo, full_project()],
+        false,
+        PROJECT_BOUND,
+        |p| {
+            // The block checks as well (datum, approximations): they see mutated blocks too.
+            read_project(p).map(|_| ()).map_err(|e| e.to_string())
+        },
+    );
     assert!(refused > 0 && ok > 0, "the mutations should give both");
 }
 
@@ -749,7 +779,10 @@ fn huge_header_counts_allocate_nothing_for_them() {
         assert!(peak < 1 << 20, "{name}: {peak} bytes");
     }
     let e = read_bal(&dir.join("obs.txt")).unwrap_err();
-    assert_eq!((e.line, e.field.as_deref()), (Some(3), Some("camera_index")));
+    assert_eq!(
+        (e.line, e.field.as_deref()),
+        (Some(3), Some("camera_index"))
+    );
     // A count beyond u32: refused as out of range, naming the field.
     let path = dir.join("over.txt");
     std::fs::write(&path, "1 1 99999999999\n").unwrap();
@@ -763,7 +796,10 @@ fn a_bzip2_bomb_is_refused_early() {
     let dir = scratch("bomb");
     // 48 MB of blanks after a header, as 48 streams of 1 MB (compressed once).
     let mega = bzip2(&vec![b' '; 1 << 20]);
-    for (name, head) in [("blanks", &b""[..]), ("after-header", &b"1 1 1\n0 0 1 2\n"[..])] {
+    for (name, head) in [
+        ("blanks", &b""[..]),
+        ("after-header", &b"1 1 1\n0 0 1 2\n"[..]),
+    ] {
         let mut bytes = bzip2(head);
         for _ in 0..48 {
             bytes.extend_from_slice(&mega);
@@ -876,7 +912,10 @@ fn what_is_not_a_regular_file_is_refused_before_it_is_read() {
     if zero.exists() {
         let e = control_error("dev-zero", zero);
         assert_eq!(e.file, zero);
-        assert!(e.message.contains("a character device, not a regular file"), "{e}");
+        assert!(
+            e.message.contains("a character device, not a regular file"),
+            "{e}"
+        );
         let (e, _) = bal_error(zero);
         assert!(e.message.contains("character device"), "{e}");
     }
@@ -894,7 +933,11 @@ fn what_is_not_a_regular_file_is_refused_before_it_is_read() {
         // `measured` fails the test if it does.
         let e = control_error("fifo", &fifo);
         assert_eq!(e.file, fifo);
-        assert!(e.message.contains("a named pipe (FIFO), not a regular file"), "{e}");
+        assert!(
+            e.message
+                .contains("a named pipe (FIFO), not a regular file"),
+            "{e}"
+        );
         let (e, _) = bal_error(&fifo);
         assert!(e.message.contains("FIFO"), "{e}");
         // A COLMAP file that is a FIFO.
@@ -909,7 +952,10 @@ fn what_is_not_a_regular_file_is_refused_before_it_is_read() {
         let m = model.clone();
         let (outcome, _) = measured("colmap fifo", move || read_colmap_folder(&m));
         let message = outcome.unwrap_err();
-        assert!(message.contains("points3D.txt") && message.contains("FIFO"), "{message}");
+        assert!(
+            message.contains("points3D.txt") && message.contains("FIFO"),
+            "{message}"
+        );
     } else {
         eprintln!("no mkfifo here: the FIFO cases are skipped");
     }

@@ -290,11 +290,7 @@ impl Tokens<'_> {
                 what,
                 format!("index {v} is out of range (there are {limit})"),
             )),
-            _ => Err(self.err(
-                line,
-                what,
-                format!("'{}' is not an index", self.text(tok)),
-            )),
+            _ => Err(self.err(line, what, format!("'{}' is not an index", self.text(tok)))),
         }
     }
 }
@@ -313,7 +309,9 @@ pub fn read_bal(path: &Path) -> Result<BalProblem, InputError> {
         size
     };
     if !compressed {
-        let size = usize::try_from(size).unwrap_or(CHUNK).clamp(16 * MAX_TOKEN, CHUNK);
+        let size = usize::try_from(size)
+            .unwrap_or(CHUNK)
+            .clamp(16 * MAX_TOKEN, CHUNK);
         let source = Source::Plain(Chunker {
             reader: file,
             size,

@@ -398,7 +398,9 @@ pub(crate) fn incomplete_model(folder: &Path) -> Option<InputError> {
             .collect()
     };
     // The format with more of its files there (binary on a tie, as COLMAP reads it first).
-    let format = formats.into_iter().max_by_key(|&f| (held(f).len(), f == ColmapFormat::Binary))?;
+    let format = formats
+        .into_iter()
+        .max_by_key(|&f| (held(f).len(), f == ColmapFormat::Binary))?;
     let present = held(format);
     if present.is_empty() {
         return None;

@@ -80,13 +80,17 @@ fn kind_of(file_type: std::fs::FileType) -> &'static str {
 /// device such as /dev/zero reads without end.
 pub(crate) fn open_regular(path: &Path, what: &str) -> Result<(std::fs::File, u64), InputError> {
     let fail = |message: String| InputError::new(path, None, None, message);
-    let not_regular = |t| format!("cannot read {what}: it is {}, not a regular file", kind_of(t));
+    let not_regular = |t| {
+        format!(
+            "cannot read {what}: it is {}, not a regular file",
+            kind_of(t)
+        )
+    };
     let meta = std::fs::metadata(path).map_err(|e| fail(format!("cannot read {what}: {e}")))?;
     if !meta.is_file() {
         return Err(fail(not_regular(meta.file_type())));
     }
-    let file =
-        std::fs::File::open(path).map_err(|e| fail(format!("cannot read {what}: {e}")))?;
+    let file = std::fs::File::open(path).map_err(|e| fail(format!("cannot read {what}: {e}")))?;
     // What was opened may have been swapped for something else meanwhile.
     let meta = file
         .metadata()
