@@ -600,6 +600,35 @@ fn fuzz_folder(
 // ---------------------------------------------------------------------------------------------
 // The fuzz runs
 
+/// The numbers of a BAL file that was read, bit for bit those of the simplest reading of its
+/// text (split at white space, `str::parse`): the reader's fast paths change nothing.
+fn same_as_reference(path: &Path, bal: &krarup_core::BalProblem) {
+    let text = std::fs::read_to_string(path).unwrap();
+    let text = text.strip_prefix('\u{feff}').unwrap_or(&text);
+    let words: Vec<&str> = text.split_ascii_whitespace().collect();
+    let mut expected = Vec::new();
+    let mut got: Vec<f64> = Vec::new();
+    for (k, (c, p, xy)) in bal.observations.iter().enumerate() {
+        let w = &words[3 + 4 * k..7 + 4 * k];
+        assert_eq!(
+            (w[0].parse(), w[1].parse()),
+            (Ok(*c), Ok(*p)),
+            "{}",
+            path.display()
+        );
+        expected.extend([w[2], w[3]]);
+        got.extend(xy);
+    }
+    expected.extend(&words[3 + 4 * bal.observations.len()..]);
+    got.extend(bal.cameras.iter().flatten());
+    got.extend(bal.points.iter().flatten());
+    assert_eq!(expected.len(), got.len(), "{}", path.display());
+    for (w, v) in expected.iter().zip(&got) {
+        let x: f64 = w.parse().unwrap();
+        assert_eq!(x.to_bits(), v.to_bits(), "{}: '{w}'", path.display());
+    }
+}
+
 #[test]
 fn fuzz_bal_text() {
     let _turn = one_at_a_time();
@@ -621,8 +650,11 @@ fn fuzz_bal_text() {
         std::fs::write(&path, &data).unwrap();
         let what = format!("BAL text iteration {i} ({})", path.display());
         let p = path.clone();
-        let (outcome, peak) =
-            measured(&what, move || read_bal(&p).map(|_| ()).map_err(input_error));
+        let (outcome, peak) = measured(&what, move || {
+            read_bal(&p)
+                .map(|b| same_as_reference(&p, &b))
+                .map_err(input_error)
+        });
         check_bound(&what, data.len(), peak, READER_BOUND);
         let _ = std::fs::remove_file(&path);
         if let Err(message) = &outcome {
