@@ -264,9 +264,6 @@ impl Tokens<'_> {
 
     fn number(&mut self, what: &str) -> Result<f64, InputError> {
         let (tok, line) = self.next(what)?;
-        if let Some(v) = fast_f64(&self.chunk[tok.clone()]) {
-            return Ok(v);
-        }
         match std::str::from_utf8(&self.chunk[tok.clone()]).map(str::parse::<f64>) {
             Ok(Ok(v)) if v.is_finite() => Ok(v),
             _ => Err(self.err(
@@ -279,12 +276,7 @@ impl Tokens<'_> {
 
     fn index(&mut self, what: &str, limit: usize) -> Result<u32, InputError> {
         let (tok, line) = self.next(what)?;
-        let bytes = &self.chunk[tok.clone()];
-        let parsed = match fast_u64(bytes) {
-            Some(v) => Ok(Ok(v)),
-            None => std::str::from_utf8(bytes).map(str::parse::<u64>),
-        };
-        match parsed {
+        match std::str::from_utf8(&self.chunk[tok.clone()]).map(str::parse::<u64>) {
             Ok(Ok(v)) if v < limit as u64 => Ok(v as u32),
             Ok(Ok(v)) => Err(self.err(
                 line,
@@ -294,108 +286,6 @@ impl Tokens<'_> {
             _ => Err(self.err(line, what, format!("'{}' is not an index", self.text(tok)))),
         }
     }
-}
-
-/// `tok` as an index when it is at most 19 digits (with `+`, as `str::parse` takes it);
-/// `None` sends it to `str::parse`.
-fn fast_u64(tok: &[u8]) -> Option<u64> {
-    let digits = tok.strip_prefix(b"+").unwrap_or(tok);
-    if digits.is_empty() || digits.len() > 19 {
-        return None;
-    }
-    let mut v = 0u64;
-    for &b in digits {
-        if !b.is_ascii_digit() {
-            return None;
-        }
-        v = 10 * v + u64::from(b - b'0');
-    }
-    Some(v)
-}
-
-/// Powers of ten that are exact doubles.
-const POW10: [f64; 23] = [
-    1e0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9, 1e10, 1e11, 1e12, 1e13, 1e14, 1e15, 1e16,
-    1e17, 1e18, 1e19, 1e20, 1e21, 1e22,
-];
-
-/// `tok` as a double when it is a plain decimal (`[+-]digits[.digits][(e|E)[+-]digits]`)
-/// whose digits make an integer m below 2^53 and whose power of ten is within 10^±22: m and
-/// the power are exact doubles, and one multiplication or division rounds correctly, so the
-/// value is bit for bit what `str::parse` gives (Clinger's fast path, which `str::parse`
-/// takes too after more general work). `None` sends the token to `str::parse`.
-fn fast_f64(tok: &[u8]) -> Option<f64> {
-    let (negative, rest) = match tok.first()? {
-        b'-' => (true, &tok[1..]),
-        b'+' => (false, &tok[1..]),
-        _ => (false, tok),
-    };
-    let (mut m, mut significant, mut digits, mut exponent) = (0u64, 0usize, 0usize, 0i64);
-    let mut i = 0;
-    let mut digit = |b: u8, m: &mut u64| -> Option<()> {
-        if *m > 0 || b != b'0' {
-            significant += 1;
-            if significant > 19 {
-                return None;
-            }
-        }
-        *m = 10 * *m + u64::from(b - b'0');
-        Some(())
-    };
-    while i < rest.len() && rest[i].is_ascii_digit() {
-        digit(rest[i], &mut m)?;
-        digits += 1;
-        i += 1;
-    }
-    if i < rest.len() && rest[i] == b'.' {
-        i += 1;
-        while i < rest.len() && rest[i].is_ascii_digit() {
-            digit(rest[i], &mut m)?;
-            digits += 1;
-            exponent -= 1;
-            i += 1;
-        }
-    }
-    if digits == 0 {
-        return None;
-    }
-    if i < rest.len() && (rest[i] == b'e' || rest[i] == b'E') {
-        i += 1;
-        let sign = match rest.get(i) {
-            Some(b'-') => {
-                i += 1;
-                -1
-            }
-            Some(b'+') => {
-                i += 1;
-                1
-            }
-            _ => 1,
-        };
-        let start = i;
-        let mut e = 0i64;
-        while i < rest.len() && rest[i].is_ascii_digit() && i - start < 4 {
-            e = 10 * e + i64::from(rest[i] - b'0');
-            i += 1;
-        }
-        if i == start {
-            return None;
-        }
-        exponent += sign * e;
-    }
-    if i != rest.len() || m >= 1 << 53 {
-        return None;
-    }
-    let v = if m == 0 {
-        0.0
-    } else if (0..=22).contains(&exponent) {
-        m as f64 * POW10[exponent as usize]
-    } else if (-22..0).contains(&exponent) {
-        m as f64 / POW10[(-exponent) as usize]
-    } else {
-        return None;
-    };
-    Some(if negative { -v } else { v })
 }
 
 /// Read a BAL file (`.bz2` is decompressed, every stream of it, on a second thread while the
@@ -605,102 +495,6 @@ mod tests {
         assert_eq!(b.cameras, c.cameras);
         assert_eq!(b.points, c.points);
         assert_eq!(b.observations, c.observations);
-    }
-
-    #[test]
-    fn fast_number_parsing_is_bit_identical_to_str_parse() {
-        let mut words: Vec<String> = [
-            "0",
-            "-0",
-            "+0",
-            "0.0",
-            "-0.0",
-            "1",
-            "+1",
-            "-1",
-            "1.",
-            ".5",
-            "-.5",
-            "1e5",
-            "1E+05",
-            "1e-05",
-            "1.597070e+03",
-            "-4.733700e+02",
-            "9007199254740991",
-            "9007199254740992",
-            "9007199254740993",
-            "123456789012345678",
-            "1234567890123456789",
-            "12345678901234567890",
-            "0.1",
-            "0.3",
-            "2.2250738585072014e-308",
-            "1e22",
-            "1e23",
-            "1e-22",
-            "1e-23",
-            "1.7976931348623157e308",
-            "4.9e-324",
-            "0000000000000000000001.5",
-            "1.00000000000000000000",
-            "1e0000",
-            "1e00001",
-            ".",
-            "e5",
-            "1e",
-            "1e+",
-            "+",
-            "-",
-            "1.2.3",
-            "1e5.5",
-            "nan",
-            "inf",
-            "-inf",
-            "0x10",
-            "1_0",
-            "--1",
-            "+-1",
-            " 1",
-        ]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
-        // And many generated ones: digits, a point, an exponent.
-        let mut x = 0x2545_f491_4f6c_dd1du64;
-        for _ in 0..200_000 {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            let digits = (x % 20 + 1) as usize;
-            let mut w = String::new();
-            if x & (1 << 20) != 0 {
-                w.push('-');
-            }
-            for k in 0..digits {
-                w.push(char::from(b'0' + ((x >> (k % 60)) % 10) as u8));
-            }
-            if x & (1 << 21) != 0 {
-                w.insert((x >> 22) as usize % (w.len() + 1), '.');
-            }
-            if x & (1 << 30) != 0 {
-                w.push_str(&format!("e{}", (x >> 31) as i64 % 60 - 30));
-            }
-            words.push(w);
-        }
-        for w in &words {
-            match (fast_f64(w.as_bytes()), w.parse::<f64>()) {
-                (Some(a), Ok(b)) => assert_eq!(a.to_bits(), b.to_bits(), "{w}"),
-                (Some(a), Err(_)) => panic!("{w}: fast {a}, str::parse refuses it"),
-                (None, _) => {}
-            }
-            match (fast_u64(w.as_bytes()), w.parse::<u64>()) {
-                (Some(a), Ok(b)) => assert_eq!(a, b, "{w}"),
-                (Some(a), Err(_)) => panic!("{w}: fast {a}, str::parse refuses it"),
-                (None, _) => {}
-            }
-        }
-        assert!(fast_f64(b"1.597070e+03").is_some() && fast_f64(b"-0").is_some());
-        assert_eq!(fast_f64(b"-0").map(f64::to_bits), Some((-0.0f64).to_bits()));
     }
 
     #[test]
