@@ -156,7 +156,9 @@ struct Tokens<'a> {
     /// Whether the text is the decompressed content of a `.bz2` (for messages).
     compressed: bool,
     source: Source,
-    chunk: Vec<u8>,
+    /// The current chunk as text: a chunk ends after a whitespace byte, so never inside a
+    /// character; one that is not UTF-8 has its bad bytes replaced (they are in no number).
+    chunk: String,
     pos: usize,
     /// Bytes of the chunks before this one.
     before: u64,
@@ -192,10 +194,12 @@ impl Tokens<'_> {
                 ),
             ));
         }
-        let used = std::mem::take(&mut self.chunk);
+        let used = std::mem::take(&mut self.chunk).into_bytes();
         match self.source.next(used) {
             Ok(Some(c)) => {
-                self.chunk = c;
+                // Checked once a chunk, not once a word.
+                self.chunk = String::from_utf8(c)
+                    .unwrap_or_else(|e| String::from_utf8_lossy(e.as_bytes()).into_owned());
                 self.pos = 0;
                 Ok(true)
             }
@@ -227,7 +231,7 @@ impl Tokens<'_> {
     ) -> Result<Option<(std::ops::Range<usize>, usize)>, InputError> {
         // Plain loops: the tokenizer is most of the parsing time.
         loop {
-            let (bytes, mut pos, mut line) = (&self.chunk, self.pos, self.line);
+            let (bytes, mut pos, mut line) = (self.chunk.as_bytes(), self.pos, self.line);
             while pos < bytes.len() && bytes[pos].is_ascii_whitespace() {
                 line += usize::from(bytes[pos] == b'\n');
                 pos += 1;
@@ -240,7 +244,7 @@ impl Tokens<'_> {
                 return Ok(None);
             }
         }
-        let (bytes, start) = (&self.chunk, self.pos);
+        let (bytes, start) = (self.chunk.as_bytes(), self.pos);
         let mut pos = start;
         while pos < bytes.len() && !bytes[pos].is_ascii_whitespace() {
             pos += 1;
@@ -258,14 +262,14 @@ impl Tokens<'_> {
         Ok(Some((start..self.pos, self.line)))
     }
 
-    fn text(&self, token: std::ops::Range<usize>) -> std::borrow::Cow<'_, str> {
-        String::from_utf8_lossy(&self.chunk[token])
+    fn text(&self, token: std::ops::Range<usize>) -> &str {
+        &self.chunk[token]
     }
 
     fn number(&mut self, what: &str) -> Result<f64, InputError> {
         let (tok, line) = self.next(what)?;
-        match std::str::from_utf8(&self.chunk[tok.clone()]).map(str::parse::<f64>) {
-            Ok(Ok(v)) if v.is_finite() => Ok(v),
+        match self.chunk[tok.clone()].parse::<f64>() {
+            Ok(v) if v.is_finite() => Ok(v),
             _ => Err(self.err(
                 line,
                 what,
@@ -276,9 +280,9 @@ impl Tokens<'_> {
 
     fn index(&mut self, what: &str, limit: usize) -> Result<u32, InputError> {
         let (tok, line) = self.next(what)?;
-        match std::str::from_utf8(&self.chunk[tok.clone()]).map(str::parse::<u64>) {
-            Ok(Ok(v)) if v < limit as u64 => Ok(v as u32),
-            Ok(Ok(v)) => Err(self.err(
+        match self.chunk[tok.clone()].parse::<u64>() {
+            Ok(v) if v < limit as u64 => Ok(v as u32),
+            Ok(v) => Err(self.err(
                 line,
                 what,
                 format!("index {v} is out of range (there are {limit})"),
@@ -332,7 +336,7 @@ fn parse(
         path,
         compressed,
         source,
-        chunk: Vec::new(),
+        chunk: String::new(),
         pos: 0,
         before: 0,
         tokens: 0,
@@ -340,7 +344,7 @@ fn parse(
         ended: false,
     };
     // A byte order mark, as the CSV reader accepts it.
-    if t.refill("num_cameras")? && t.chunk.starts_with("\u{feff}".as_bytes()) {
+    if t.refill("num_cameras")? && t.chunk.starts_with('\u{feff}') {
         t.pos = 3;
     }
     let counts = [
