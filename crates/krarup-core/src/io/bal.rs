@@ -27,12 +27,12 @@ pub struct BalProblem {
 
 /// Text is parsed in chunks of about this size, each ending after a whitespace byte.
 const CHUNK: usize = 1 << 18;
-/// The longest number or index taken (a double needs 25 characters at most).
+/// The longest number or index taken (the shortest text of any double has 24 characters).
 const MAX_TOKEN: usize = 200;
 /// The most bytes of text a number may take on average, whitespace included; with
 /// [`SLACK`], what a file may hold for the numbers read so far. Keeps memory and time
 /// proportional to the content when a small `.bz2` inflates to gigabytes of blanks.
-pub const MAX_BYTES_PER_NUMBER: u64 = 128;
+const MAX_BYTES_PER_NUMBER: u64 = 128;
 const SLACK: u64 = 1 << 16;
 
 /// Decompressed chunks in flight between the decompressing thread and the parser.
@@ -294,8 +294,8 @@ impl Tokens<'_> {
 
 /// Read a BAL file (`.bz2` is decompressed, every stream of it, on a second thread while the
 /// text is parsed). Memory stays proportional to the content: nothing is reserved for more
-/// items than the file's bytes can hold, and text that holds fewer numbers than
-/// [`MAX_BYTES_PER_NUMBER`] allows is refused as it is read.
+/// items than the file's bytes can hold, and text that holds less than one number per 128
+/// bytes is refused as it is read.
 pub fn read_bal(path: &Path) -> Result<BalProblem, InputError> {
     let (file, size) = open_regular(path, "the file")?;
     let compressed = path.extension().is_some_and(|e| e == "bz2");
