@@ -4,10 +4,11 @@
 //! deterministic mutations of a seed corpus: the BAL files of `tests/data`, a small COLMAP model
 //! written by the crate's own writers, the demo project `python/krarup/examples/demo` and a
 //! small project with every optional table. Every input is written to a temporary file and
-//! read through the public functions on a worker thread, and must come back (Ok or an
-//! `InputError`, never a panic) within [`TIME_LIMIT`], having allocated at its peak no more
-//! than a fixed multiple of the input's size plus a constant ([`Bound`]): a counting global
-//! allocator of this test binary tracks the bytes held.
+//! read through the public functions, and must come back (Ok or an `InputError`, never a
+//! panic) within [`TIME_LIMIT`] (a watchdog thread ends the run otherwise), having allocated
+//! at its peak no more than a fixed multiple of the input's size plus a constant ([`Bound`]):
+//! a counting global allocator of this test binary tracks the bytes held. The values of every
+//! BAL text that reads are checked bit for bit against `str::parse` of its words.
 //!
 //! `KRARUP_FUZZ_ITERATIONS` sets the mutations per reader (default [`DEFAULT_ITERATIONS`]) and
 //! `KRARUP_FUZZ_SEED` the seed of the generator, for longer runs (`KRARUP_FUZZ_VERBOSE=1`
