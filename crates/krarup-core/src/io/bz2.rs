@@ -1,12 +1,14 @@
-//! bzip2 decompression, block-parallel and bounded.
+//! bzip2 decompression with the blocks decoded in parallel.
 //!
 //! A bzip2 stream is a header (`BZh1`..`BZh9`), blocks that each start with the 48-bit magic
 //! 0x314159265359 at any bit offset, and an end marker 0x177245385090 with the stream's
 //! combined CRC. Every block decodes on its own, so each is cut out of the bit stream, given a
 //! header and an end marker of its own (a one-block stream's combined CRC is its block CRC)
-//! and decoded on the rayon pool. Streams written back to back (pbzip2, lbzip2) are handled the
-//! same way. Compressed data may contain the magic by chance; a block that does not decode is
-//! then decoded again sequentially, so the result never depends on the split.
+//! and decoded on the rayon pool, a few blocks at a time and handed out in order. Streams
+//! written back to back (pbzip2, lbzip2) are handled the same way. Compressed data may hold
+//! the magic by chance, and a block of long runs may inflate a thousandfold: a block that does
+//! not decode, or inflates past [`BLOCK_CAP`], sends the rest of the file through the
+//! sequential decoder, so the bytes read never depend on the split and memory stays bounded.
 
 use std::io::Read;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -35,28 +37,124 @@ impl std::fmt::Display for Bz2Error {
     }
 }
 
-/// Decompress every stream of `data`, refusing output beyond `limit` bytes. Memory stays
-/// within the limit plus a chunk per thread, however much the data would inflate.
-pub(crate) fn decompress(data: &[u8], limit: usize) -> Result<Vec<u8>, Bz2Error> {
-    let blocks = match split_blocks(data) {
-        Some(b) if b.len() > 1 => b,
-        _ => return sequential(data, limit, &AtomicUsize::new(0)),
-    };
-    let produced = AtomicUsize::new(0);
-    let parts: Vec<Result<Vec<u8>, Bz2Error>> = blocks
-        .par_iter()
-        .map(|&(start, end)| sequential(&one_block_stream(data, start, end), limit, &produced))
-        .collect();
-    let mut out = Vec::with_capacity(produced.load(Ordering::Relaxed).min(limit));
-    for part in parts {
-        match part {
-            Ok(p) => out.extend_from_slice(&p),
-            // a false magic (or real corruption): the sequential decoder decides
-            Err(Bz2Error::Corrupt(_)) => return sequential(data, limit, &AtomicUsize::new(0)),
-            Err(e) => return Err(e),
+/// The most a block may inflate to on the parallel path (a block holds at most 900 kB before
+/// its run-length stage; text has few runs).
+const BLOCK_CAP: usize = 2 << 20;
+/// Blocks decoded at once, at most.
+const WAVE: usize = 4;
+
+/// Every stream of a bzip2 file, its blocks decoded in parallel.
+pub(crate) struct BlockReader {
+    data: std::sync::Arc<Vec<u8>>,
+    blocks: Vec<(usize, usize)>,
+    next: usize,
+    ready: std::collections::VecDeque<Vec<u8>>,
+    pos: usize,
+    delivered: u64,
+    sequential: Option<(bzip2::read::MultiBzDecoder<ArcCursor>, u64)>,
+}
+
+/// The compressed bytes, shared with the sequential decoder.
+pub(crate) struct ArcCursor(std::io::Cursor<std::sync::Arc<Vec<u8>>>);
+
+impl Read for ArcCursor {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        let data = self.0.get_ref().clone();
+        let at = (self.0.position() as usize).min(data.len());
+        let n = buf.len().min(data.len() - at);
+        buf[..n].copy_from_slice(&data[at..at + n]);
+        self.0.set_position((at + n) as u64);
+        Ok(n)
+    }
+}
+
+impl BlockReader {
+    /// A reader of the whole compressed file `data`.
+    pub(crate) fn new(data: Vec<u8>) -> Self {
+        let blocks = split_blocks(&data).unwrap_or_default();
+        let mut reader = BlockReader {
+            data: std::sync::Arc::new(data),
+            blocks,
+            next: 0,
+            ready: Default::default(),
+            pos: 0,
+            delivered: 0,
+            sequential: None,
+        };
+        if reader.blocks.len() < 2 {
+            reader.go_sequential();
+        }
+        reader
+    }
+
+    fn go_sequential(&mut self) {
+        let cursor = ArcCursor(std::io::Cursor::new(self.data.clone()));
+        self.sequential = Some((bzip2::read::MultiBzDecoder::new(cursor), self.delivered));
+        self.ready.clear();
+    }
+
+    /// Decode the next few blocks at once; false at the end.
+    fn decode_wave(&mut self) -> bool {
+        let end =
+            (self.next + WAVE.min(rayon::current_num_threads().max(1))).min(self.blocks.len());
+        if self.next == end {
+            return false;
+        }
+        let data = &self.data;
+        let wave: Vec<Result<Vec<u8>, Bz2Error>> = self.blocks[self.next..end]
+            .par_iter()
+            .map(|&(start, stop)| {
+                let stream = one_block_stream(data, start, stop);
+                sequential(&stream, BLOCK_CAP, &AtomicUsize::new(0))
+            })
+            .collect();
+        self.next = end;
+        if wave.iter().any(|w| w.is_err()) {
+            self.go_sequential();
+            return true;
+        }
+        self.ready.extend(wave.into_iter().flatten());
+        true
+    }
+}
+
+impl Read for BlockReader {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        loop {
+            if let Some((decoder, skip)) = &mut self.sequential {
+                // what the parallel path handed out already is decoded again and dropped
+                while *skip > 0 {
+                    let mut scratch = [0u8; 1 << 14];
+                    let want = scratch
+                        .len()
+                        .min(usize::try_from(*skip).unwrap_or(usize::MAX));
+                    let n = decoder.read(&mut scratch[..want])?;
+                    if n == 0 {
+                        return Ok(0);
+                    }
+                    *skip -= n as u64;
+                }
+                return decoder.read(buf);
+            }
+            if let Some(front) = self.ready.front() {
+                let n = buf.len().min(front.len() - self.pos);
+                buf[..n].copy_from_slice(&front[self.pos..self.pos + n]);
+                self.pos += n;
+                self.delivered += n as u64;
+                if self.pos == front.len() {
+                    self.ready.pop_front();
+                    self.pos = 0;
+                }
+                if n > 0 || buf.is_empty() {
+                    return Ok(n);
+                }
+                continue;
+            }
+            if !self.decode_wave() {
+                return Ok(0);
+            }
         }
     }
-    Ok(out)
 }
 
 /// Decompress with the reference decoder, every stream, counting the bytes into `produced`
@@ -110,8 +208,11 @@ fn split_blocks(data: &[u8]) -> Option<Vec<(usize, usize)>> {
         })
         .collect();
     marks.sort_unstable();
-    if marks.last().is_none_or(|m| m.1) {
-        return None;
+    // the last mark ends the last stream: its CRC and padding must end the file (the
+    // sequential decoder reports anything after it)
+    match marks.last() {
+        Some(&(bit, false)) if (bit + 80).div_ceil(8) == data.len() => {}
+        _ => return None,
     }
     Some(
         marks
@@ -213,66 +314,86 @@ mod tests {
         out
     }
 
+    fn read_all(packed: &[u8]) -> std::io::Result<Vec<u8>> {
+        let mut out = Vec::new();
+        BlockReader::new(packed.to_vec()).read_to_end(&mut out)?;
+        Ok(out)
+    }
+
     #[test]
     fn several_blocks_decode_in_parallel_to_the_same_bytes() {
         let plain = text(450_000);
         let packed = compress(&plain, 1); // 100 kB blocks: several of them
         let blocks = split_blocks(&packed).unwrap();
         assert!(blocks.len() >= 4, "{} blocks", blocks.len());
-        assert_eq!(decompress(&packed, usize::MAX).unwrap(), plain);
+        assert_eq!(read_all(&packed).unwrap(), plain);
+        // read in small pieces, across the blocks' ends
+        let mut reader = BlockReader::new(packed);
+        let (mut out, mut piece) = (Vec::new(), [0u8; 1000]);
+        loop {
+            let n = reader.read(&mut piece).unwrap();
+            if n == 0 {
+                break;
+            }
+            out.extend_from_slice(&piece[..n]);
+        }
+        assert_eq!(out, plain);
+        assert!(
+            reader.sequential.is_none(),
+            "the parallel path decoded every block"
+        );
     }
 
     #[test]
     fn streams_back_to_back_are_all_read() {
-        let (a, b) = (text(150_000), text(90_000));
+        let (a, b) = (text(250_000), text(190_000));
         let mut packed = compress(&a, 1);
-        packed.extend_from_slice(&compress(&b, 9));
+        packed.extend_from_slice(&compress(&b, 1));
         let mut plain = a.clone();
         plain.extend_from_slice(&b);
-        assert_eq!(decompress(&packed, usize::MAX).unwrap(), plain);
-        assert_eq!(
-            sequential(&packed, usize::MAX, &AtomicUsize::new(0)).unwrap(),
-            plain
-        );
+        assert!(split_blocks(&packed).unwrap().len() >= 4);
+        assert_eq!(read_all(&packed).unwrap(), plain);
     }
 
     #[test]
     fn a_small_stream_and_an_empty_one_decode() {
-        assert_eq!(
-            decompress(&compress(b"3 7 19\n", 9), 100).unwrap(),
-            b"3 7 19\n"
-        );
-        assert_eq!(decompress(&compress(b"", 9), 100).unwrap(), b"");
+        assert_eq!(read_all(&compress(b"3 7 19\n", 9)).unwrap(), b"3 7 19\n");
+        assert_eq!(read_all(&compress(b"", 9)).unwrap(), b"");
     }
 
     #[test]
-    fn output_past_the_limit_is_refused_without_being_held() {
-        let packed = compress(&vec![b' '; 5_000_000], 9);
-        assert!(packed.len() < 10_000);
+    fn a_block_that_inflates_past_the_cap_goes_through_the_sequential_decoder() {
+        let mut plain = text(150_000);
+        plain.extend(std::iter::repeat_n(b' ', 5 * BLOCK_CAP));
+        plain.extend_from_slice(&text(150_000));
+        let packed = compress(&plain, 1);
+        assert!(split_blocks(&packed).unwrap().len() >= 3);
+        let mut reader = BlockReader::new(packed.clone());
+        let mut out = Vec::new();
+        reader.read_to_end(&mut out).unwrap();
+        assert_eq!(out, plain);
+        assert!(
+            reader.sequential.is_some(),
+            "the long run went the sequential way"
+        );
+        let produced = AtomicUsize::new(0);
         assert_eq!(
-            decompress(&packed, 1_000_000),
+            sequential(&packed, 1_000_000, &produced).map(|v| v.len()),
             Err(Bz2Error::TooLarge(1_000_000))
         );
-        assert_eq!(decompress(&packed, 5_000_000).unwrap().len(), 5_000_000);
     }
 
     #[test]
-    fn corrupt_data_is_an_error_not_a_panic() {
-        let mut packed = compress(&text(300_000), 1);
-        let middle = packed.len() / 2;
-        packed[middle] ^= 0x55;
-        assert!(matches!(
-            decompress(&packed, usize::MAX),
-            Err(Bz2Error::Corrupt(_))
-        ));
-        packed.truncate(middle);
-        assert!(matches!(
-            decompress(&packed, usize::MAX),
-            Err(Bz2Error::Corrupt(_))
-        ));
-        assert!(matches!(
-            decompress(b"BZh9garbage", 100),
-            Err(Bz2Error::Corrupt(_))
-        ));
+    fn corrupt_data_and_trailing_garbage_are_errors_not_panics() {
+        let packed = compress(&text(300_000), 1);
+        let mut flipped = packed.clone();
+        flipped[packed.len() / 2] ^= 0x55;
+        assert!(read_all(&flipped).is_err());
+        assert!(read_all(&packed[..packed.len() / 2]).is_err());
+        assert!(read_all(b"BZh9garbage").is_err());
+        let mut trailing = packed.clone();
+        trailing.extend_from_slice(b"junk");
+        assert!(split_blocks(&trailing).is_none());
+        assert!(read_all(&trailing).is_err());
     }
 }
