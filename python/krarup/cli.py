@@ -5,12 +5,14 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import signal
 import sys
 import tempfile
+import threading
 from pathlib import Path
 
 import krarup
-from krarup import evaluate, simulate
+from krarup import _krarup, evaluate, simulate
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, as shells report it
@@ -96,25 +98,81 @@ def _not_converged_note(result: krarup.Result) -> str:
     return f"{note}; every result is written; --set {limit_option} lets it go on"
 
 
+class _Interrupted(KeyboardInterrupt):
+    """Ctrl-C, with what it left on disk: the message main() prints after `krarup: `."""
+
+
+def _out_path(value: str, option: str) -> Path:
+    if not value.strip():
+        raise krarup.OptionsError(f"{option} is empty: name a folder or file to write")
+    return Path(value)
+
+
+def _check_outputs(out, export, inputs, folder=None) -> None:
+    """Every output path checked before any work, as the writers will check it (results.md):
+    a bad one is a bad argument (exit 2) naming its option."""
+    try:
+        _krarup._check_results_folder(out, inputs, "--out")
+        if export is not None:
+            _krarup._check_export(export, inputs, out, folder, "--export")
+    except krarup.OutputError as e:
+        raise krarup.OptionsError(str(e)) from None
+
+
+def _write_outputs(result, out: Path, export: Path | None = None) -> None:
+    """Write the results folder (and the export) with Ctrl-C held until both are done: each
+    is written whole or not at all, so an interrupt meanwhile truly comes after them."""
+    seen = []
+    hold = threading.current_thread() is threading.main_thread()
+    if hold:
+        previous = signal.signal(signal.SIGINT, lambda signum, frame: seen.append(signum))
+    try:
+        result.write(out)
+        if export is not None:
+            result.export(export)
+    finally:
+        if hold:
+            signal.signal(signal.SIGINT, previous)  # a pending Ctrl-C is recorded first
+    if seen:
+        raise _Interrupted(_written(out, export))
+
+
+def _written(out: Path, export: Path | None) -> str:
+    also = f" and the export to {export}" if export is not None else ""
+    return f"interrupted after the results were written to {out}{also}"
+
+
 def _run_adjust(project_path, out, method, settings, threads, quiet, export=None):
+    _check_outputs(out, export, [project_path])
     project = krarup.read_project(project_path)
     if export is not None and project.format == "project":
         raise krarup.OptionsError(
             "--export writes BAL and COLMAP models; a project's adjusted values are the "
             "results folder"
         )
+    _check_outputs(out, export, project.files, project.format == "colmap")
     for w in project.warnings:
         print(f"warning: {w}", file=sys.stderr)
-    result = krarup.adjust(
-        project,
-        method=method,
-        settings=settings,
-        threads=threads,
-        progress=_progress_printer(quiet),
-    )
-    result.write(out)
-    if export is not None:
-        result.export(export)
+    try:
+        result = krarup.adjust(
+            project,
+            method=method,
+            settings=settings,
+            threads=threads,
+            progress=_progress_printer(quiet),
+        )
+    except KeyboardInterrupt:
+        raise _Interrupted(f"interrupted; no results were written to {out}") from None
+    _write_outputs(result, out, export)
+    try:
+        _report(result, project, out)
+    except KeyboardInterrupt:
+        raise _Interrupted(_written(out, export)) from None
+    ran = result.status in ("converged", "not_converged")
+    return (EXIT_OK if ran else EXIT_FAILED), result
+
+
+def _report(result, project, out) -> None:
     _summary(result, out)
     for e in result.cameras:
         print(f"camera {e['camera']} {e['parameter']}: {e['value']:.6g} +- {e['sd']:.2g}")
@@ -150,8 +208,6 @@ def _run_adjust(project_path, out, method, settings, threads, quiet, export=None
             f"{what}: {result.rms:.4g} {unit}; over the kept observations: "
             f"{result.rms_kept:.4g} {unit}"
         )
-    ran = result.status in ("converged", "not_converged")
-    return (EXIT_OK if ran else EXIT_FAILED), result
 
 
 def cmd_adjust(args) -> int:
@@ -160,18 +216,21 @@ def cmd_adjust(args) -> int:
         settings["precision"] = "true"
     code, _ = _run_adjust(
         Path(args.project),
-        Path(args.out),
+        _out_path(args.out, "--out"),
         args.method,
         settings,
         args.threads,
         args.quiet,
-        Path(args.export) if args.export else None,
+        _out_path(args.export, "--export") if args.export is not None else None,
     )
     return code
 
 
 def cmd_demo(args) -> int:
-    out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="krarup-demo-"))
+    if args.out is not None:
+        out = _out_path(args.out, "--out")
+    else:
+        out = Path(tempfile.mkdtemp(prefix="krarup-demo-"))
     print(f"krarup demo: adjusting the bundled block {DEMO}")
     code, result = _run_adjust(DEMO, out, args.method, {}, args.threads, args.quiet)
     truth = json.loads((DEMO / "truth.json").read_text())
@@ -209,6 +268,9 @@ def cmd_orient(args) -> int:
     settings = _settings(args.set)
     if args.method:
         settings = {"method": args.method, **settings}
+    out = _out_path(args.out, "--out")
+    absolute = args.orientation == "absolute"
+    _check_outputs(out, None, [args.model, args.control] if absolute else [args.project])
     if args.orientation == "absolute":
         result = krarup.orient_absolute(
             args.model,
@@ -222,8 +284,11 @@ def cmd_orient(args) -> int:
         result = krarup.orient_relative(args.project, *args.images, settings=settings)
     else:
         result = krarup.orient_resection(args.project, args.image, settings=settings)
-    result.write(args.out)
-    _orient_summary(result, Path(args.out))
+    _write_outputs(result, out)
+    try:
+        _orient_summary(result, out)
+    except KeyboardInterrupt:
+        raise _Interrupted(_written(out, None)) from None
     return EXIT_OK if result.status in ("converged", "not_converged") else EXIT_FAILED
 
 
@@ -329,8 +394,11 @@ def main(argv: list[str] | None = None) -> int:
     except krarup.InternalError as e:
         print(f"krarup: {e}", file=sys.stderr)
         return EXIT_FAILED
-    except KeyboardInterrupt:  # the core stops after the iteration it is in
-        print("krarup: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as e:  # the core stops after the iteration it is in
+        print(
+            f"krarup: {e}" if isinstance(e, _Interrupted) else "krarup: interrupted",
+            file=sys.stderr,
+        )
         return EXIT_INTERRUPTED
     except BrokenPipeError:  # `krarup ... | head`: the reader left; the results are written
         sys.stderr.close()

@@ -77,6 +77,15 @@ impl PyProject {
             Input::Colmap(m, _) => m.folder.display().to_string(),
         }
     }
+    /// Every input file read (project.toml and the tables it names; the BAL file; COLMAP: the
+    /// model's three files): the places no output may go.
+    #[getter]
+    fn files(&self) -> Vec<String> {
+        self.inputs()
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect()
+    }
     /// `project`, `bal` or `colmap`.
     #[getter]
     fn format(&self) -> &'static str {
@@ -437,6 +446,15 @@ impl PyResult_ {
     /// Write the adjusted input back in its own format (BAL: a BAL text file; COLMAP: the three
     /// files of the model, text or binary as read, into the folder `path`).
     fn export(&self, py: Python<'_>, path: PathBuf) -> PyResult<()> {
+        let folder = match &self.outcome.scene {
+            krarup_core::Scene::Bal(_) => Some(false),
+            krarup_core::Scene::Colmap(_) => Some(true),
+            krarup_core::Scene::Block(_) => None,
+        };
+        if folder.is_some() {
+            krarup_core::io::check_export_path(&path, &self.inputs, None, folder, "path")
+                .map_err(errors::OutputError::new_err)?;
+        }
         match &self.outcome.scene {
             krarup_core::Scene::Bal(b) => {
                 errors::detached(py, || krarup_core::io::write_bal(&path, b))?
@@ -477,16 +495,18 @@ impl PyResult_ {
     fn options<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
         options_dict(py, &self.outcome.options)
     }
-    /// Write the results folder; returns the paths written.
-    fn write(&self, py: Python<'_>, out: PathBuf) -> PyResult<Vec<String>> {
+    /// Write the results folder `path`, whole or not at all (results.md); returns the paths
+    /// written.
+    fn write(&self, py: Python<'_>, path: PathBuf) -> PyResult<Vec<String>> {
         let ctx = ResultsContext {
             angle_to_radians: self.angle_to_radians,
             inputs: &self.inputs,
             extra: self.extra.clone(),
         };
-        let written =
-            errors::detached(py, || krarup_core::write_results(&out, &self.outcome, &ctx))?
-                .map_err(|m| errors::to_py(Error::Output(m)))?;
+        let written = errors::detached(py, || {
+            krarup_core::write_results(&path, &self.outcome, &ctx, "path")
+        })?
+        .map_err(|m| errors::to_py(Error::Output(m)))?;
         Ok(written.iter().map(|p| p.display().to_string()).collect())
     }
     fn __repr__(&self) -> String {
@@ -511,6 +531,30 @@ fn trace_dict<'py>(py: Python<'py>, t: &krarup_core::TraceEntry) -> PyResult<Bou
     d.set_item("max_correction", t.max_correction)?;
     d.set_item("damped", t.damped)?;
     Ok(d)
+}
+
+/// Check a results folder before any work (results.md): OutputError naming `argument` if
+/// writing it would fail or replace what krarup did not write.
+#[pyfunction]
+fn _check_results_folder(path: PathBuf, inputs: Vec<PathBuf>, argument: &str) -> PyResult<()> {
+    krarup_core::io::check_results_folder(&path, &inputs, argument)
+        .map_err(errors::OutputError::new_err)
+}
+
+/// Check an export path before any work: OutputError naming `argument` if it is, holds or lies
+/// in an input or in the results folder `results`; `folder`: a COLMAP (True) or BAL (False)
+/// export, None when not known yet.
+#[pyfunction]
+#[pyo3(signature = (path, inputs, results, folder, argument))]
+fn _check_export(
+    path: PathBuf,
+    inputs: Vec<PathBuf>,
+    results: Option<PathBuf>,
+    folder: Option<bool>,
+    argument: &str,
+) -> PyResult<()> {
+    krarup_core::io::check_export_path(&path, &inputs, results.as_deref(), folder, argument)
+        .map_err(errors::OutputError::new_err)
 }
 
 /// Read a project (a folder holding project.toml, or the file itself).
@@ -695,6 +739,8 @@ fn _krarup(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(adjust, m)?)?;
     m.add_function(wrap_pyfunction!(default_options, m)?)?;
     m.add_function(wrap_pyfunction!(_panic_in_core, m)?)?;
+    m.add_function(wrap_pyfunction!(_check_results_folder, m)?)?;
+    m.add_function(wrap_pyfunction!(_check_export, m)?)?;
     m.add_class::<network::PyNetworkResult>()?;
     m.add_function(wrap_pyfunction!(network::adjust_linear, m)?)?;
     m.add_function(wrap_pyfunction!(network::adjust_nonlinear, m)?)?;

@@ -180,8 +180,8 @@ impl PyNetworkResult {
         py.import("json")?.call_method1("loads", (text,))
     }
     /// Write the results folder (whole or not at all); returns the paths written.
-    fn write(&self, py: Python<'_>, out: PathBuf) -> PyResult<Vec<String>> {
-        let written = errors::detached(py, || write_orientation(&out, &self.inner))?
+    fn write(&self, py: Python<'_>, path: PathBuf) -> PyResult<Vec<String>> {
+        let written = errors::detached(py, || write_orientation(&path, &self.inner, "path"))?
             .map_err(|m| errors::to_py(Error::Output(m)))?;
         Ok(written.iter().map(|p| p.display().to_string()).collect())
     }

@@ -13,7 +13,9 @@ pub use colmap::{
     ColmapFormat, ColmapImage, ColmapModel, ColmapObservation, ColmapPoint2D, ColmapPoint3D,
 };
 pub use project::{read_project, read_project_files, AngleUnit, Project};
-pub(crate) use results::write_all;
-pub use results::{write_results, ResultsContext};
+pub use results::{
+    check_export_path, check_results_folder, write_results, ResultsContext, RESULT_FILES,
+};
+pub(crate) use results::{check_target, write_target};
 pub use table::InputError;
 pub(crate) use table::Table;

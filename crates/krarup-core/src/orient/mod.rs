@@ -277,8 +277,14 @@ pub fn orientation_summary(o: &Orientation) -> serde_json::Value {
     serde_json::Value::Object(s)
 }
 
-/// Write the results folder of an orientation, whole or not at all.
-pub fn write_orientation(dir: &Path, o: &Orientation) -> Result<Vec<PathBuf>, String> {
+/// Write the results folder of an orientation, whole or not at all; `argument` names `dir` in
+/// messages.
+pub fn write_orientation(
+    dir: &Path,
+    o: &Orientation,
+    argument: &str,
+) -> Result<Vec<PathBuf>, String> {
+    let target = crate::io::check_target(dir, &o.inputs, argument)?;
     let summary =
         serde_json::to_string_pretty(&orientation_summary(o)).map_err(|e| e.to_string())? + "\n";
     let mut params = String::from("parameter,value,sd,fixed\n");
@@ -312,7 +318,7 @@ pub fn write_orientation(dir: &Path, o: &Orientation) -> Result<Vec<PathBuf>, St
         }
         files.push(("points.csv", pts));
     }
-    crate::io::write_all(dir, &files, &o.inputs)
+    crate::io::write_target(dir, &target, &files, argument)
 }
 
 #[cfg(test)]
