@@ -25,12 +25,85 @@ pub struct ResultsContext<'a> {
     pub extra: serde_json::Map<String, serde_json::Value>,
 }
 
-/// `x` as results.md writes numbers (shortest round-trip text, no exponent; empty when not
-/// finite), appended to `s` without a String of its own.
+/// `x` as results.md writes numbers, the text of Rust's `{}` (the shortest that reads back to
+/// the same double, no exponent), empty when not finite; appended to `s`. Ryu finds the same
+/// shortest digits several times faster; they are laid out here as `{}` would.
 fn put_num(s: &mut String, x: f64) {
-    if x.is_finite() {
-        let _ = write!(s, "{x}");
+    if !x.is_finite() {
+        return;
     }
+    let mut buffer = ryu::Buffer::new();
+    let text = buffer.format_finite(x);
+    if text.contains('e') {
+        return put_scientific(s, x, text);
+    }
+    // "123.45" as `{}` writes it; "120.0" is "120".
+    if let Some(int) = text.strip_suffix(".0") {
+        s.push_str(int);
+        return;
+    }
+    let frac = text.len() - text.find('.').map_or(text.len(), |p| p + 1);
+    if is_halfway(x, -(frac as i32)) {
+        let _ = write!(s, "{x}");
+    } else {
+        s.push_str(text);
+    }
+}
+
+/// Two shortest texts are equally close to x only when x lies exactly halfway between them,
+/// which needs x = odd * 2^(j-1), j the place of the last digit (10^j); Ryu and `{}` may break
+/// that tie differently, so such (rare) values are written by `{}` itself.
+fn is_halfway(x: f64, j: i32) -> bool {
+    binary_valuation(x) == j - 1
+}
+
+/// Ryu's exponent form ("1.25e-7", "-3e22") laid out without an exponent.
+fn put_scientific(s: &mut String, x: f64, text: &str) {
+    let (mantissa, exponent) = text.split_once('e').unwrap_or((text, "0"));
+    let exponent: i32 = exponent.parse().unwrap_or(0);
+    let (negative, mantissa) = match mantissa.strip_prefix('-') {
+        Some(m) => (true, m),
+        None => (false, mantissa),
+    };
+    let (int, frac) = mantissa.split_once('.').unwrap_or((mantissa, ""));
+    // The significant digits (Ryu writes one before the point, none of them trailing zeros),
+    // and how many stand before the decimal point.
+    let digits: String = [int, frac].concat();
+    let point = int.len() as i32 + exponent;
+    if is_halfway(x, point - digits.len() as i32) {
+        let _ = write!(s, "{x}");
+        return;
+    }
+    if negative {
+        s.push('-');
+    }
+    let zeros = |s: &mut String, k: usize| s.extend((0..k).map(|_| '0'));
+    if point <= 0 {
+        s.push_str("0.");
+        zeros(s, point.unsigned_abs() as usize);
+        s.push_str(&digits);
+    } else if point as usize >= digits.len() {
+        s.push_str(&digits);
+        zeros(s, point as usize - digits.len());
+    } else {
+        let (int, frac) = digits.split_at(point as usize);
+        s.push_str(int);
+        s.push('.');
+        s.push_str(frac);
+    }
+}
+
+/// The power of two in the finite nonzero `x`: x = odd * 2^v.
+fn binary_valuation(x: f64) -> i32 {
+    let bits = x.to_bits();
+    let exponent = ((bits >> 52) & 0x7ff) as i32;
+    let fraction = bits & ((1 << 52) - 1);
+    let (m, e) = if exponent == 0 {
+        (fraction, -1074)
+    } else {
+        (fraction | (1 << 52), exponent - 1075)
+    };
+    e + m.trailing_zeros() as i32
 }
 
 /// An identifier, quoted when it holds a comma, a quote or a newline.
@@ -374,14 +447,15 @@ fn points_csv(outcome: &Outcome, point_rows: &[(String, [f64; 3], usize, bool)])
     points
 }
 
-/// Write every file to a temporary name, then rename them all into place.
+/// Write every file into `dir` under a temporary name, then rename them into place one by one
+/// (the exports: a BAL file, a COLMAP model, written beside what the folder holds).
 pub(crate) fn write_all<C: AsRef<[u8]>>(
     dir: &Path,
     files: &[(&str, C)],
     inputs: &[PathBuf],
 ) -> Result<Vec<PathBuf>, String> {
     std::fs::create_dir_all(dir)
-        .map_err(|e| format!("cannot create the results folder {}: {e}", dir.display()))?;
+        .map_err(|e| format!("cannot create the folder {}: {e}", dir.display()))?;
     let canonical_inputs: Vec<PathBuf> = inputs
         .iter()
         .filter_map(|p| p.canonicalize().ok())
@@ -392,7 +466,7 @@ pub(crate) fn write_all<C: AsRef<[u8]>>(
         if let Ok(c) = target.canonicalize() {
             if canonical_inputs.contains(&c) {
                 return Err(format!(
-                    "refusing to overwrite the input file {}: choose another --out folder",
+                    "refusing to overwrite the input file {}: choose another place",
                     target.display()
                 ));
             }
@@ -743,7 +817,7 @@ fn process_alive(pid: u32, entry: &std::fs::DirEntry) -> bool {
         .and_then(|m| m.modified())
         .ok()
         .and_then(|t| t.elapsed().ok())
-        .is_none_or(|age| age.as_secs() < 86_400)
+        .map_or(true, |age| age.as_secs() < 86_400)
 }
 
 /// The test-only hook `KRARUP_TEST_WRITE_PAUSE=STEP[,no_exchange][,seconds=N]`, read once: at
@@ -997,6 +1071,55 @@ mod tests {
         assert_eq!(e, "--out is empty: name a folder or file to write");
         assert_eq!(names(&base), ["file", "mine"]);
         let _ = std::fs::remove_dir_all(&base);
+    }
+
+    #[test]
+    fn numbers_are_written_as_rusts_display_writes_them() {
+        let mut x: u64 = 0x9E37_79B9_7F4A_7C15;
+        let mut values = vec![
+            0.0,
+            -0.0,
+            1.0,
+            -1.0,
+            0.1,
+            1e-7,
+            1.5e-300,
+            1e16,
+            1.2345e22,
+            123456.0,
+            5e-324,
+            f64::MAX,
+            f64::MIN_POSITIVE,
+            0.3,
+            2.0f64.powi(60),
+            1e15 + 0.3,
+            9.999999999999999e22,
+        ];
+        for k in 0..4096 {
+            // values with few binary digits after the point: where halfway ties live
+            values.push(1e15 + k as f64 / 8.0);
+            values.push(2f64.powi(52) + k as f64 / 2.0);
+            values.push(123456789012345.0 + k as f64 / 64.0);
+            values.push(-(9e15 + k as f64 / 4.0));
+        }
+        for _ in 0..200_000 {
+            // xorshift: every bit pattern, so every exponent and digit count
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            values.push(f64::from_bits(x));
+            values.push((x >> 11) as f64 / (1u64 << 53) as f64 * 1e4 - 5e3);
+        }
+        for v in values {
+            let mut s = String::new();
+            put_num(&mut s, v);
+            let expected = if v.is_finite() {
+                format!("{v}")
+            } else {
+                String::new()
+            };
+            assert_eq!(s, expected, "{v:e}");
+        }
     }
 
     #[test]
