@@ -812,12 +812,13 @@ fn process_alive(pid: u32, entry: &std::fs::DirEntry) -> bool {
     if Path::new("/proc/self").exists() {
         return Path::new("/proc").join(pid.to_string()).exists();
     }
-    entry
+    let stale = entry
         .metadata()
         .and_then(|m| m.modified())
         .ok()
         .and_then(|t| t.elapsed().ok())
-        .map_or(true, |age| age.as_secs() < 86_400)
+        .is_some_and(|age| age.as_secs() >= 86_400);
+    !stale
 }
 
 /// The test-only hook `KRARUP_TEST_WRITE_PAUSE=STEP[,no_exchange][,seconds=N]`, read once: at
@@ -1093,7 +1094,7 @@ mod tests {
             0.3,
             2.0f64.powi(60),
             1e15 + 0.3,
-            9.999999999999999e22,
+            1e23,
         ];
         for k in 0..4096 {
             // values with few binary digits after the point: where halfway ties live
