@@ -7,7 +7,7 @@
 //! and decoded on the rayon pool, a few blocks at a time and handed out in order. Streams
 //! written back to back (pbzip2, lbzip2) are handled the same way. Compressed data may hold
 //! the magic by chance, and a block of long runs may inflate a thousandfold: a block that does
-//! not decode, or inflates past [`BLOCK_CAP`], sends the rest of the file through the
+//! not decode, or inflates past [`block_cap`], sends the rest of the file through the
 //! sequential decoder, so the bytes read never depend on the split and memory stays bounded.
 
 use std::io::Read;
@@ -37,9 +37,16 @@ impl std::fmt::Display for Bz2Error {
     }
 }
 
-/// The most a block may inflate to on the parallel path (a block holds at most 900 kB before
+/// The most any block may inflate to on the parallel path (a block holds at most 900 kB before
 /// its run-length stage; text has few runs).
 const BLOCK_CAP: usize = 2 << 20;
+/// The most a block of `packed` compressed bytes may inflate to on the parallel path: text
+/// inflates 3 to 10 times; what inflates far more (runs of one byte, a bomb) goes the
+/// sequential way, where the reader's own bounds apply as it streams.
+fn block_cap(packed: usize) -> usize {
+    BLOCK_CAP.min(packed.saturating_mul(16) + (64 << 10))
+}
+
 /// Blocks decoded at once, at most.
 const WAVE: usize = 4;
 
@@ -105,7 +112,7 @@ impl BlockReader {
             .par_iter()
             .map(|&(start, stop)| {
                 let stream = one_block_stream(data, start, stop);
-                sequential(&stream, BLOCK_CAP, &AtomicUsize::new(0))
+                sequential(&stream, block_cap(stream.len()), &AtomicUsize::new(0))
             })
             .collect();
         self.next = end;
