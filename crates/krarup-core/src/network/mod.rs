@@ -544,6 +544,7 @@ impl<R: Residuals> Model for NetworkModel<R> {
                 residuals.copy_from_slice(&trial);
                 return Ok(StepReport {
                     max_correction,
+                    max_image_correction: 0.0,
                     damped: attempt > 0,
                     relative_decrease: if before > 0.0 {
                         (before - after) / before

@@ -58,6 +58,10 @@ pub struct GroupInfo {
 pub struct StepReport {
     /// Largest correction to a coordinate of a resolved object point (object units).
     pub max_correction: f64,
+    /// Largest correction of the other unknowns the convergence test watches, in object
+    /// units: projection centres, angles times the length scale, shared camera parameters as
+    /// the image displacement they cause times length / principal distance (0: none watched).
+    pub max_image_correction: f64,
     /// Whether Levenberg-Marquardt damping was needed to reduce the weighted sum of squares.
     pub damped: bool,
     /// Decrease of the weighted sum of squares relative to its value before the step.
@@ -587,7 +591,10 @@ impl<M: Model> Runner<'_, M> {
                 message: format!("redundancy n' - u = {redundancy} is not positive: too few observations keep a weight of at least {}", self.opts.sigma0_min_weight),
             });
         }
-        if !sigma0.is_finite() || !step.max_correction.is_finite() {
+        if !sigma0.is_finite()
+            || !step.max_correction.is_finite()
+            || !step.max_image_correction.is_finite()
+        {
             return Err(ModelFailure {
                 kind: Status::Diverged,
                 message: format!(
@@ -616,7 +623,11 @@ impl<M: Model> Runner<'_, M> {
         }
         let stalled = self.opts.function_tolerance > 0.0
             && step.relative_decrease < self.opts.function_tolerance;
-        Ok(if step.max_correction < self.tolerance || stalled {
+        // The points' test decides as before; an iteration whose images (or shared camera
+        // parameters) still move has not converged, even with no free point to watch.
+        let still =
+            step.max_correction < self.tolerance && step.max_image_correction < self.tolerance;
+        Ok(if still || stalled {
             Iteration::Converged
         } else {
             Iteration::Continue
@@ -1151,6 +1162,7 @@ mod tests {
             self.residuals(residuals);
             Ok(StepReport {
                 max_correction: dx.abs(),
+                max_image_correction: 0.0,
                 damped: false,
                 relative_decrease: 1.0,
             })
@@ -1158,6 +1170,79 @@ mod tests {
         fn resolved(&self, _p: &[f64]) -> Vec<bool> {
             vec![true]
         }
+    }
+
+    /// The mean watched as an image parameter would be: no point correction at all, and an
+    /// image correction that shrinks a hundredfold per step (a block of fixed control points).
+    struct HeldPoints {
+        mean: Mean,
+        image_correction: f64,
+    }
+
+    impl Model for HeldPoints {
+        fn groups(&self) -> &[GroupInfo] {
+            self.mean.groups()
+        }
+        fn sigma_ref(&self) -> f64 {
+            self.mean.sigma_ref()
+        }
+        fn free_unknowns(&self) -> usize {
+            self.mean.free_unknowns()
+        }
+        fn length_scale(&self) -> f64 {
+            self.mean.length_scale()
+        }
+        fn residuals(&self, out: &mut [f64]) {
+            self.mean.residuals(out)
+        }
+        fn step(
+            &mut self,
+            weights: &[f64],
+            p: &[f64],
+            residuals: &mut [f64],
+        ) -> Result<StepReport, ModelFailure> {
+            let report = self.mean.step(weights, p, residuals)?;
+            let image_correction = self.image_correction;
+            self.image_correction *= 0.01;
+            Ok(StepReport {
+                max_correction: 0.0,
+                max_image_correction: image_correction,
+                ..report
+            })
+        }
+        fn resolved(&self, p: &[f64]) -> Vec<bool> {
+            self.mean.resolved(p)
+        }
+    }
+
+    #[test]
+    fn moving_images_keep_a_run_without_point_corrections_going() {
+        let run = |image_correction: f64, ls_max_iterations: usize| {
+            let opts = Options {
+                method: Method::LeastSquares,
+                ls_max_iterations,
+                ..Options::default()
+            };
+            let mut m = HeldPoints {
+                mean: Mean::new(sample()),
+                image_correction,
+            };
+            run_schedule(&mut m, &opts, &mut |_| ControlFlow::Continue(()))
+        };
+        // tolerance 1e-5 x length 1: corrections 1, 1e-2, 1e-4 keep it going, 1e-6 stops it
+        let d = run(1.0, 10);
+        assert_eq!(d.status, Status::Converged, "{:?}", d.message);
+        assert_eq!(d.trace.len(), 4);
+        assert!(d.trace.iter().all(|t| t.max_correction == 0.0));
+        // images at rest: the points' test decides alone, after the first step as before
+        let d = run(0.0, 10);
+        assert_eq!((d.status, d.trace.len()), (Status::Converged, 1));
+        // images still moving at the iteration limit
+        let d = run(1.0, 3);
+        assert_eq!((d.status, d.trace.len()), (Status::NotConverged, 3));
+        // a correction that is not finite is a diverged run, as a point's is
+        let d = run(f64::NAN, 10);
+        assert_eq!(d.status, Status::Diverged, "{:?}", d.message);
     }
 
     fn sample() -> Vec<f64> {
@@ -1380,6 +1465,7 @@ mod tests {
             self.residuals(residuals);
             Ok(StepReport {
                 max_correction: d[0].abs().max(d[1].abs()),
+                max_image_correction: 0.0,
                 damped: false,
                 relative_decrease: 1.0,
             })

@@ -79,6 +79,21 @@ impl Projector<6> for FrameProjector {
         [params[0], params[1], params[2]]
     }
 
+    /// Projection centres in object units, angles (radians) times the length scale: the
+    /// displacement of the image's rays at the block's viewing distance.
+    fn correction_size(&self, d: &[f64; 6], length: f64) -> f64 {
+        let centre = d[0].abs().max(d[1].abs()).max(d[2].abs());
+        let angle = d[3].abs().max(d[4].abs()).max(d[5].abs());
+        if centre.is_nan() || angle.is_nan() {
+            return f64::NAN;
+        }
+        centre.max(angle * length)
+    }
+
+    fn image_distance(&self, image: usize) -> Option<f64> {
+        Some(self.calibration(image).values[0])
+    }
+
     fn shared_count(&self) -> usize {
         self.layout.count()
     }

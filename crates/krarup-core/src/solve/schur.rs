@@ -64,6 +64,19 @@ pub trait Projector<const B: usize>: Sync {
     }
     /// The projection centre of an image (for the viewing-distance estimate).
     fn centre(&self, params: &[f64; B]) -> [f64; 3];
+    /// The size of the correction `d` to an image's parameters for the convergence test, in
+    /// object units (`length` converts radians). 0 by default: the images are not watched.
+    fn correction_size(&self, d: &[f64; B], length: f64) -> f64 {
+        let _ = (d, length);
+        0.0
+    }
+    /// The image distance (principal distance, focal length) of an image's camera, which
+    /// turns the image displacement a correction of shared parameters causes into an angle.
+    /// `None` by default: the shared parameters are not watched.
+    fn image_distance(&self, image: usize) -> Option<f64> {
+        let _ = image;
+        None
+    }
     /// Number of parameters shared between images (free camera parameters); none by default.
     fn shared_count(&self) -> usize {
         0
@@ -1738,6 +1751,50 @@ impl<const B: usize, P: Projector<B>> Model for SchurModel<B, P> {
 }
 
 impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
+    /// The largest correction of `step` to the images and the shared parameters, in object
+    /// units (see [`StepReport::max_image_correction`]): the image displacement of the shared
+    /// parameters, linearised with the Jacobians `shared`, at any observation, times
+    /// length / image distance of its camera. NaN stays NaN, so the schedule sees it.
+    fn image_correction(&self, step: &LinearStep<B>, shared: &SharedRows) -> f64 {
+        let length = self.length_scale;
+        let largest = |a: f64, b: f64| {
+            if a.is_nan() || b.is_nan() {
+                f64::NAN
+            } else {
+                a.max(b)
+            }
+        };
+        let images = step
+            .dc
+            .par_iter()
+            .map(|d| self.projector.correction_size(d, length))
+            .reduce(|| 0.0, largest);
+        if step.dg.is_empty() {
+            return images;
+        }
+        let cameras = (0..self.slot_observed.len())
+            .into_par_iter()
+            .filter_map(|s| {
+                let c = self
+                    .projector
+                    .image_distance(self.slot_observed[s].0 as usize)?
+                    .abs();
+                if c.is_nan() || c == 0.0 {
+                    return None;
+                }
+                let row = shared.get(s)?;
+                let dg = step.dg.get(row.start..row.start + row.count)?;
+                let shift = row
+                    .d
+                    .iter()
+                    .map(|j| j.iter().zip(dg).map(|(j, d)| j * d).sum::<f64>().abs())
+                    .fold(0.0, largest);
+                Some(shift * length / c)
+            })
+            .reduce(|| 0.0, largest);
+        largest(images, cameras)
+    }
+
     /// One step from the Jacobians `evals` at the current estimate (see [`Model::step`]).
     fn step_from(
         &mut self,
@@ -1829,6 +1886,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                     .filter(|(_, &r)| r)
                     .map(|(d, _)| alpha * d[0].abs().max(d[1].abs()).max(d[2].abs()))
                     .fold(0.0, f64::max);
+                let max_image_correction = alpha * self.image_correction(&step, shared);
                 if self.rule == StepRule::LevenbergMarquardt {
                     self.lambda = if k == 0 {
                         // Nielsen's update from the gain ratio of actual to predicted decrease.
@@ -1854,6 +1912,7 @@ impl<const B: usize, P: Projector<B>> SchurModel<B, P> {
                 };
                 return Ok(StepReport {
                     max_correction,
+                    max_image_correction,
                     damped: attempt > 0 || k > 0 || redamped,
                     relative_decrease,
                 });
