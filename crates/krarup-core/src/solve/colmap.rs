@@ -141,6 +141,15 @@ impl Projector<6> for ColmapProjector {
         std::array::from_fn(|j| -(r[0][j] * params[3] + r[1][j] * params[4] + r[2][j] * params[5]))
     }
 
+    fn correction_size(&self, d: &[f64; 6], length: f64) -> f64 {
+        let angle = d[0].abs().max(d[1].abs()).max(d[2].abs());
+        let shift = d[3].abs().max(d[4].abs()).max(d[5].abs());
+        if angle.is_nan() || shift.is_nan() {
+            return f64::NAN;
+        }
+        shift.max(angle * length)
+    }
+
     fn shared_count(&self) -> usize {
         self.layout.count()
     }

@@ -77,6 +77,15 @@ impl Projector<9> for BalProjector {
     fn centre(&self, params: &[f64; 9]) -> [f64; 3] {
         bal_centre(params)
     }
+
+    fn correction_size(&self, d: &[f64; 9], length: f64) -> f64 {
+        let angle = d[0].abs().max(d[1].abs()).max(d[2].abs());
+        let shift = d[3].abs().max(d[4].abs()).max(d[5].abs());
+        if angle.is_nan() || shift.is_nan() {
+            return f64::NAN;
+        }
+        shift.max(angle * length)
+    }
 }
 
 /// Adjust a BAL problem (no control, no datum: Levenberg-Marquardt throughout), with image
