@@ -82,11 +82,12 @@ impl Projector<6> for FrameProjector {
     /// Projection centres in object units, angles (radians) times the length scale: the
     /// displacement of the image's rays at the block's viewing distance.
     fn correction_size(&self, d: &[f64; 6], length: f64) -> f64 {
-        let centre = d[0].abs().max(d[1].abs()).max(d[2].abs());
-        let angle = d[3].abs().max(d[4].abs()).max(d[5].abs());
-        if centre.is_nan() || angle.is_nan() {
+        // f64::max drops a NaN: a correction that is not finite must reach the schedule
+        if d.iter().any(|x| x.is_nan()) {
             return f64::NAN;
         }
+        let centre = d[0].abs().max(d[1].abs()).max(d[2].abs());
+        let angle = d[3].abs().max(d[4].abs()).max(d[5].abs());
         centre.max(angle * length)
     }
 
@@ -316,5 +317,33 @@ pub fn write_back(block: &mut Block, model: &BundleModel) {
     }
     for (p, x) in block.points.iter_mut().zip(&problem.points) {
         p.xyz = *x;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{FrameProjector, Projector, SharedLayout};
+    use crate::geometry::{Calibration, FrameCamera};
+
+    #[test]
+    fn frame_corrections_are_sized_in_object_units() {
+        let projector = FrameProjector {
+            camera_of: vec![0],
+            cameras: vec![Calibration::new(FrameCamera {
+                principal_distance: 153.0,
+                x0: 0.0,
+                y0: 0.0,
+            })],
+            layout: SharedLayout::new(vec![Vec::new()]),
+            plain: vec![true],
+            names: vec!["cam".into()],
+        };
+        // centres in object units, angles (radians) times the length
+        let size = |d: [f64; 6]| projector.correction_size(&d, 1500.0);
+        assert_eq!(size([0.0, -0.02, 0.01, 0.0, 0.0, 0.0]), 0.02);
+        assert!((size([0.001, 0.0, 0.0, 0.0, -2e-5, 1e-5]) - 0.03).abs() < 1e-15);
+        assert!(size([0.0, 0.0, 0.0, f64::NAN, 0.0, 0.0]).is_nan());
+        // the shared parameters' image shift is turned into an angle by the principal distance
+        assert_eq!(projector.image_distance(0), Some(153.0));
     }
 }

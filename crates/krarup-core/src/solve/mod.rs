@@ -79,11 +79,12 @@ impl Projector<9> for BalProjector {
     }
 
     fn correction_size(&self, d: &[f64; 9], length: f64) -> f64 {
-        let angle = d[0].abs().max(d[1].abs()).max(d[2].abs());
-        let shift = d[3].abs().max(d[4].abs()).max(d[5].abs());
-        if angle.is_nan() || shift.is_nan() {
+        // f64::max drops a NaN: a correction that is not finite must reach the schedule
+        if d.iter().any(|x| x.is_nan()) {
             return f64::NAN;
         }
+        let angle = d[0].abs().max(d[1].abs()).max(d[2].abs());
+        let shift = d[3].abs().max(d[4].abs()).max(d[5].abs());
         shift.max(angle * length)
     }
 }
