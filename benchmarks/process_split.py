@@ -5,8 +5,9 @@ reading the file, the solve and writing the results folder. This program measure
 problem (default: Trafalgar, problem-21-11315-pre.txt.bz2) and each thread count:
 
 * whole: the wall time of the command ``krarup adjust FILE --out DIR --method least_squares
-  --quiet --threads T`` as a user runs it (the ``krarup`` script next to this Python), best of
-  ``--repeat`` runs, each into a fresh results folder;
+  --quiet --threads T`` as a user runs it (the ``krarup`` script next to this Python, with
+  Python's bytecode cache on as after ``pip install``), best of ``--repeat`` runs after one
+  that warms the caches, each into a fresh results folder;
 * its split, each best of ``--repeat``: start-up (the wall time of the process ``krarup
   --version``: the interpreter, the imports and the argument parser), read
   (``krarup.read_bal``), solve (``krarup.adjust``) and write (``result.write``), the last three
@@ -50,17 +51,23 @@ def krarup_command() -> list[str]:
     return [str(script)]
 
 
+# As a user's Python: bytecode cached (pip compiles it on install; an editable install or
+# PYTHONDONTWRITEBYTECODE would compile every module at every start)
+USER_ENV = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+
+
 def best_wall(command: list[str], repeat: int, fresh_out: Path | None = None) -> float:
+    """Best wall time of ``repeat`` runs, after one run that warms the caches."""
     best = math.inf
-    for _ in range(repeat):
+    for k in range(repeat + 1):
         if fresh_out is not None and fresh_out.exists():
             shutil.rmtree(fresh_out)
         start = time.perf_counter()
-        done = subprocess.run(command, capture_output=True, text=True)
+        done = subprocess.run(command, capture_output=True, text=True, env=USER_ENV)
         seconds = time.perf_counter() - start
         if done.returncode != 0:
             sys.exit(f"{' '.join(command)} exited {done.returncode}: {done.stderr.strip()}")
-        best = min(best, seconds)
+        best = min(best, seconds) if k else best
     return best
 
 

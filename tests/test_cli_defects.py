@@ -447,3 +447,32 @@ def test_demo_copy_writes_the_bundled_block_as_a_project_of_ones_own(tmp_path, c
     assert cli.main(["demo", "--copy", str(target)]) == 2
     assert "already exists" in capsys.readouterr().err
     assert (target / "note.txt").read_text() == "mine"
+
+
+def test_each_command_parses_the_same_with_its_own_parser_alone():
+    from krarup import cli
+
+    cases = [
+        ["adjust", "p", "--out", "o", "--set", "a=1", "--threads", "2", "--quiet"],
+        ["demo", "--copy", "d"],
+        ["orient", "relative", "p", "--images", "a", "b", "--out", "o"],
+        ["simulate", "s", "--seed", "3"],
+        ["evaluate", "--out", "e", "--seeds", "2"],
+        ["options"],
+    ]
+    assert sorted(c[0] for c in cases) == sorted(cli.COMMANDS)
+    for argv in cases:
+        whole = vars(cli.build_parser().parse_args(argv))
+        alone = vars(cli.build_parser(argv[0]).parse_args(argv))
+        # the lazy loaders of simulate and evaluate are new closures each time
+        assert whole.pop("func").__name__ == alone.pop("func").__name__, argv
+        assert whole == alone, argv
+
+
+def test_the_top_level_help_still_lists_every_command(capsys):
+    from krarup import cli
+
+    with pytest.raises(SystemExit):
+        cli.main(["--help"])
+    out = capsys.readouterr().out
+    assert all(c in out for c in cli.COMMANDS)

@@ -404,7 +404,12 @@ def _add_orient(sub) -> None:
     common(q)
 
 
-def build_parser():
+COMMANDS = ("adjust", "simulate", "demo", "orient", "evaluate", "options")
+
+
+def build_parser(only: str | None = None):
+    """The argument parser; with `only`, just that command's (a start-up of milliseconds:
+    the `krarup` command names its subcommand first)."""
     import argparse
 
     from krarup._arguments import evaluate_arguments, simulate_arguments
@@ -422,6 +427,35 @@ def build_parser():
     )
     sub = parser.add_subparsers(dest="command", required=True)
 
+    def wanted(name: str) -> bool:
+        return only is None or only == name
+
+    if wanted("adjust"):
+        _add_adjust(sub)
+    if wanted("simulate"):
+        p = sub.add_parser("simulate", help="write a synthetic aerial block with planted errors")
+        simulate_arguments(p)
+        p.set_defaults(func=_lazy("krarup.simulate", "run_from_args"))
+    if wanted("demo"):
+        _add_demo(sub)
+    if wanted("orient"):
+        _add_orient(sub)
+    if wanted("evaluate"):
+        p = sub.add_parser(
+            "evaluate",
+            help="compare the methods on simulated blocks (Monte-Carlo; docs/evaluation.md)",
+        )
+        evaluate_arguments(p)
+        p.set_defaults(func=_lazy("krarup.evaluate", "run_from_args"))
+    if wanted("options"):
+        p = sub.add_parser(
+            "options", help="list every option of --set and project.toml: default, values, meaning"
+        )
+        p.set_defaults(func=cmd_options)
+    return parser
+
+
+def _add_adjust(sub) -> None:
     p = sub.add_parser("adjust", help="adjust a project and write the results folder")
     p.add_argument(
         "project",
@@ -450,10 +484,8 @@ def build_parser():
     )
     p.set_defaults(func=cmd_adjust)
 
-    p = sub.add_parser("simulate", help="write a synthetic aerial block with planted errors")
-    simulate_arguments(p)
-    p.set_defaults(func=_lazy("krarup.simulate", "run_from_args"))
 
+def _add_demo(sub) -> None:
     p = sub.add_parser("demo", help="adjust the bundled example block and report")
     p.add_argument("--out", help="results folder (default: a new temporary folder)")
     p.add_argument("--method", help=METHOD_HELP)
@@ -466,19 +498,6 @@ def build_parser():
         "and adjust), adjusting nothing",
     )
     p.set_defaults(func=cmd_demo)
-    _add_orient(sub)
-
-    p = sub.add_parser(
-        "evaluate", help="compare the methods on simulated blocks (Monte-Carlo; docs/evaluation.md)"
-    )
-    evaluate_arguments(p)
-    p.set_defaults(func=_lazy("krarup.evaluate", "run_from_args"))
-
-    p = sub.add_parser(
-        "options", help="list every option of --set and project.toml: default, values, meaning"
-    )
-    p.set_defaults(func=cmd_options)
-    return parser
 
 
 def _error(text: str) -> None:
@@ -540,7 +559,9 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
 
 def _run(argv: list[str] | None) -> int:
     try:
-        args = build_parser().parse_args(argv)
+        given = sys.argv[1:] if argv is None else argv
+        only = given[0] if given and given[0] in COMMANDS else None
+        args = build_parser(only).parse_args(argv)
         return args.func(args)
     except KeyboardInterrupt as e:  # the core stops after the iteration it is in
         _error(f"krarup: {e}" if isinstance(e, _Interrupted) else "krarup: interrupted")
