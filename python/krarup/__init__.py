@@ -65,33 +65,18 @@ def __dir__() -> list[str]:
     return sorted(set(globals()) | set(__all__) | set(_SUBMODULES))
 
 
-__all__ = [
-    "OPTION_NAMES",
-    "GeometryError",
-    "InputError",
-    "InternalError",
-    "KrarupError",
-    "NetworkError",
-    "NetworkResult",
-    "OptionsError",
-    "OutputError",
-    "Project",
-    "Result",
-    "__version__",
-    "adjust",
-    "adjust_network",
-    "adjust_nonlinear",
-    "default_options",
-    "evaluate",
-    "option_table",
-    "orient_absolute",
-    "orient_relative",
-    "orient_resection",
-    "read_bal",
-    "read_colmap",
-    "read_project",
-    "simulate",
-]
+__all__ = sorted(
+    [
+        *_CORE_NAMES,
+        *_FROM_MODULES,
+        "adjust",
+        "evaluate",
+        "read_bal",
+        "read_colmap",
+        "read_project",
+        "simulate",
+    ]
+)
 
 
 _COLMAP_FILES = {
