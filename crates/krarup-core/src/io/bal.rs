@@ -464,7 +464,7 @@ pub fn write_bal(path: &Path, problem: &BalProblem) -> Result<(), String> {
     .map(|_| ())
 }
 
-/// The options a BAL problem starts from. The Danish schedule keeps SPEC.md's 3 least-squares
+/// The options a BAL problem starts from. The Danish schedule keeps the method's 3 least-squares
 /// iterations: run to convergence from poor starting values, least squares fits the gross errors
 /// and its weights then flag more good observations (benchmarks/bal_planted.py), while the
 /// reweighting steps go on converging the estimate. Plain least squares gets up to 100 damped

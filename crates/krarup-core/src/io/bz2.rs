@@ -11,7 +11,6 @@
 //! sequential decoder, so the bytes read never depend on the split and memory stays bounded.
 
 use std::io::Read;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use rayon::prelude::*;
 
@@ -62,15 +61,17 @@ pub(crate) struct BlockReader {
 }
 
 /// The compressed bytes, shared with the sequential decoder.
-pub(crate) struct ArcCursor(std::io::Cursor<std::sync::Arc<Vec<u8>>>);
+pub(crate) struct ArcCursor {
+    data: std::sync::Arc<Vec<u8>>,
+    at: usize,
+}
 
 impl Read for ArcCursor {
     fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
-        let data = self.0.get_ref().clone();
-        let at = (self.0.position() as usize).min(data.len());
-        let n = buf.len().min(data.len() - at);
-        buf[..n].copy_from_slice(&data[at..at + n]);
-        self.0.set_position((at + n) as u64);
+        let rest = &self.data[self.at..];
+        let n = buf.len().min(rest.len());
+        buf[..n].copy_from_slice(&rest[..n]);
+        self.at += n;
         Ok(n)
     }
 }
@@ -95,7 +96,10 @@ impl BlockReader {
     }
 
     fn go_sequential(&mut self) {
-        let cursor = ArcCursor(std::io::Cursor::new(self.data.clone()));
+        let cursor = ArcCursor {
+            data: self.data.clone(),
+            at: 0,
+        };
         self.sequential = Some((bzip2::read::MultiBzDecoder::new(cursor), self.delivered));
         self.ready.clear();
     }
@@ -112,7 +116,7 @@ impl BlockReader {
             .par_iter()
             .map(|&(start, stop)| {
                 let stream = one_block_stream(data, start, stop);
-                sequential(&stream, block_cap(stream.len()), &AtomicUsize::new(0))
+                sequential(&stream, block_cap(stream.len()))
             })
             .collect();
         self.next = end;
@@ -164,9 +168,9 @@ impl Read for BlockReader {
     }
 }
 
-/// Decompress with the reference decoder, every stream, counting the bytes into `produced`
-/// (shared by the blocks decoded at once) and stopping when it passes `limit`.
-fn sequential(data: &[u8], limit: usize, produced: &AtomicUsize) -> Result<Vec<u8>, Bz2Error> {
+/// Decompress with the reference decoder, every stream, stopping when the output passes
+/// `limit` bytes.
+fn sequential(data: &[u8], limit: usize) -> Result<Vec<u8>, Bz2Error> {
     const CHUNK: usize = 1 << 16;
     let mut out = Vec::new();
     let mut reader = bzip2::read::MultiBzDecoder::new(data);
@@ -180,7 +184,7 @@ fn sequential(data: &[u8], limit: usize, produced: &AtomicUsize) -> Result<Vec<u
         if n == 0 {
             return Ok(out);
         }
-        if produced.fetch_add(n, Ordering::Relaxed) + n > limit {
+        if out.len() > limit {
             return Err(Bz2Error::TooLarge(limit));
         }
     }
@@ -383,9 +387,8 @@ mod tests {
             reader.sequential.is_some(),
             "the long run went the sequential way"
         );
-        let produced = AtomicUsize::new(0);
         assert_eq!(
-            sequential(&packed, 1_000_000, &produced).map(|v| v.len()),
+            sequential(&packed, 1_000_000).map(|v| v.len()),
             Err(Bz2Error::TooLarge(1_000_000))
         );
     }

@@ -1,5 +1,5 @@
 //! Readers and writers: the photogrammetric project format, BAL files, COLMAP models and the
-//! results folder (FORMAT.md).
+//! results folder (docs/format.md, docs/results.md).
 
 mod bal;
 mod bz2;

@@ -1,4 +1,4 @@
-//! The photogrammetric project: project.toml and its CSV tables (FORMAT.md).
+//! The photogrammetric project: project.toml and its CSV tables (docs/format.md).
 
 use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
